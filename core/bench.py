@@ -1,0 +1,31 @@
+"""Benchmark: median milliseconds per servo iteration, split by stage of the loop."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.sample import procedural_die
+from core.scenarios import scenario_config
+from core.servo import ServoRunner
+
+SIZES = ((659, 494), (320, 240))
+
+
+def iteration_benchmark(max_iterations: int = 150, warmup: int = 3) -> dict[str, dict[str, float]]:
+    """Run a paper-6dof trial at each size; return median render/features/control/total ms."""
+    die = procedural_die()
+    out: dict[str, dict[str, float]] = {}
+    for w, h in SIZES:
+        runner = ServoRunner(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations), die)
+        recs = list(runner.run())[warmup:]
+        if not recs:
+            raise ValueError(f"the {w}x{h} trial stopped before the benchmark could time it")
+        r = np.array([rec.render_ms for rec in recs])
+        f = np.array([rec.features_ms for rec in recs])
+        c = np.array([rec.control_ms for rec in recs])
+        out[f"{w}x{h}"] = {
+            "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
+            "control_ms": float(np.median(c)), "total_ms": float(np.median(r + f + c)),
+            "iterations": len(recs),
+        }
+    return out

@@ -1,0 +1,222 @@
+"""The ``hvslab`` command line: trials, the z sweep, benchmarks, and the web lab.
+
+Offsets and poses at this edge are in µm and degrees; everything inside is SI.
+Bad input gives one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+
+class UsageError(Exception):
+    """A bad argument or an impossible request: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # noqa: D401 - argparse hook
+        raise UsageError(message)
+
+
+def _vector(text: str) -> tuple[float, ...]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 6 comma-separated numbers") from None
+    if len(values) != 6 or not np.all(np.isfinite(values)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be 6 finite numbers x,y,z (µm),rx,ry,rz (deg)")
+    return tuple(values)
+
+
+def _light_step(text: str) -> tuple[int, float]:
+    try:
+        it, level = text.split(":")
+        step = int(it), float(level)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not ITER:LEVEL, e.g. 8:1.5") from None
+    if step[0] < 0 or not (np.isfinite(step[1]) and step[1] > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: iteration must be >= 0 and level a number > 0")
+    return step
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not np.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hvslab", description="Hybrid defocus visual servoing lab (Cui et al., ICRA 2015).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    t = sub.add_parser("trial", help="run one servo trial")
+    t.add_argument("--scenario", default="paper-6dof")
+    t.add_argument("--method", choices=("hybrid", "intensity"), default="hybrid")
+    t.add_argument("--start", type=_vector, help="start offset from the desired pose: x,y,z µm, rx,ry,rz deg")
+    t.add_argument("--desired", type=_vector, help="desired stage pose: x,y,z µm, rx,ry,rz deg")
+    t.add_argument("--light-step", type=_light_step, action="append", help="ITER:LEVEL, repeatable")
+    t.add_argument("--noise", type=_nonneg, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--max-iter", type=_positive_int, default=None)
+    t.add_argument("--lambda", dest="lam", type=_nonneg, default=None, help="gain of eq. 5 (1/s)")
+    t.add_argument("--lambda-z", dest="lam_z", type=_nonneg, default=None, help="gain of eq. 28 (1/s)")
+    t.add_argument("--mu", type=_nonneg, default=None, help="LM damping of eq. 5")
+    t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
+    t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
+    t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    t.add_argument("--out", type=Path, help="per-iteration records: .csv or .parquet")
+
+    s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
+    s.add_argument("--noise", type=_nonneg, default=1.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true")
+
+    b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--max-iter", type=_positive_int, default=150)
+
+    w = sub.add_parser("serve", help="start the web lab")
+    w.add_argument("--host", default="127.0.0.1")
+    w.add_argument("--port", type=int, default=8080)
+    return p
+
+
+def trial_config(args: argparse.Namespace):
+    from core.control import Gains
+    from core.scenarios import offsets_from_um_deg, scenario_config
+
+    overrides: dict = {"method": args.method, "noise": args.noise, "seed": args.seed}
+    if args.start is not None:
+        overrides["start_offset"] = offsets_from_um_deg(args.start)
+    if args.desired is not None:
+        overrides["desired"] = offsets_from_um_deg(args.desired)
+    if args.light_step:
+        overrides["light_steps"] = tuple(args.light_step)
+    if args.max_iter is not None:
+        overrides["max_iterations"] = args.max_iter
+    if args.interaction is not None:
+        overrides["interaction"] = args.interaction
+    if args.no_light_compensation:
+        overrides["light_compensation"] = False
+    gains = {k: getattr(args, k) for k in ("lam", "lam_z", "mu") if getattr(args, k) is not None}
+    if gains:
+        overrides["gains"] = replace(Gains(), **gains)
+    return scenario_config(args.scenario, **overrides)
+
+
+def write_records(path: Path, runner) -> None:
+    from core.servo import IterationRecord
+
+    rows = [r.row() for r in runner.records]
+    if path.suffix.lower() == ".parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise UsageError("writing .parquet needs pyarrow: pip install pyarrow") from None
+        cols = list(zip(*rows)) if rows else [[] for _ in IterationRecord.FIELDS]
+        pq.write_table(pa.table({k: list(c) for k, c in zip(IterationRecord.FIELDS, cols)}), path)
+        return
+    if path.suffix.lower() != ".csv":
+        raise UsageError(f"--out must end in .csv or .parquet, not {path.name!r}")
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(IterationRecord.FIELDS)
+        w.writerows(rows)
+
+
+def cmd_trial(args) -> int:
+    from core.servo import ServoRunner
+
+    runner = ServoRunner(trial_config(args))
+    for rec in runner.run():
+        if not args.json:
+            e = rec.error_um_deg
+            print(f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
+                  f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
+                  f"sigma {rec.sigma_px:6.2f}px")
+    summary = runner.summary()
+    if args.out is not None:
+        write_records(args.out, runner)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['stop_reason']} after {summary['iterations']} iterations")
+    return 0
+
+
+def cmd_sweep_z(args) -> int:
+    from core.scenarios import z_sweep
+    from core.servo import TrialConfig, build_microscope
+
+    zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed)))
+    if args.json:
+        print(json.dumps({"z_um": [round(z * 1e6, 3) for z in zs], "G_per_pixel": [float(g) for g in G]}))
+    else:
+        for z, g in zip(zs, G):
+            print(f"{z * 1e6:8.1f} µm  G/px {g:10.4f}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from core.bench import iteration_benchmark
+
+    result = iteration_benchmark(max_iterations=args.max_iter)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for size, r in result.items():
+            print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
+                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']})")
+    return 0
+
+
+def cmd_serve(args) -> int:
+    from webapp.app import serve
+
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"port {args.port} is outside 0-65535")
+    serve(host=args.host, port=args.port)
+    return 0
+
+
+COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "serve": cmd_serve}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from core.stage import UnreachablePose
+
+    try:
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except (UsageError, UnreachablePose, ValueError) as exc:
+        print(f"hvslab: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hvslab: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

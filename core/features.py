@@ -1,0 +1,310 @@
+"""Visual features: image intensity (eqs. 6-12) and gradient energy with its defocus Jacobian (eqs. 13-26).
+
+A feature knows its error and its interaction matrix and nothing of the control law.
+
+Image gradient: ViSP's 7-tap antisymmetric derivative filter (``vpImageFilter::derivativeFilterX``),
+gu(i, j) = (2047 (I[i, j+1] - I[i, j-1]) + 913 (I[i, j+2] - I[i, j-2]) + 112 (I[i, j+3] - I[i, j-3])) / 8418,
+in grey levels per pixel, applied along one axis without smoothing; features use the pixels
+at least ``border`` = 10 from every edge, row-major, as ``vpFeatureLuminance`` does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+DERIVATIVE_TAPS = np.array([-112.0, -913.0, -2047.0, 0.0, 2047.0, 913.0, 112.0], np.float32) / 8418.0
+"""Correlation kernel of the 7-tap derivative filter (unit gain on a linear ramp)."""
+DERIVATIVE_NOISE_GAIN = float(2.0 * np.sum(DERIVATIVE_TAPS.astype(np.float64) ** 2))
+"""E[g] added by white noise of unit variance: g = gu^2 + gv^2 (eq. 16)."""
+_ONE = np.ones(1, np.float32)
+
+InteractionMode = Literal["desired", "current", "mean"]
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (ViSP's px, py, u0, v0) and the constant depth Z (m) of eq. 8."""
+
+    px: float
+    py: float
+    u0: float
+    v0: float
+    depth_m: float
+
+
+def image_gradient(image: NDArray) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(gu, gv) in grey levels per pixel with ViSP's 7-tap filter; positive towards larger j / i."""
+    gu = cv2.sepFilter2D(image, cv2.CV_32F, DERIVATIVE_TAPS, _ONE, borderType=cv2.BORDER_REFLECT)
+    gv = cv2.sepFilter2D(image, cv2.CV_32F, _ONE, DERIVATIVE_TAPS, borderType=cv2.BORDER_REFLECT)
+    return gu, gv
+
+
+def crop(a: NDArray, border: int) -> NDArray:
+    return a[border : a.shape[0] - border, border : a.shape[1] - border]
+
+
+def gradient_energy(image: NDArray, border: int = 10) -> float:
+    """G per pixel: the mean over feature pixels of g = ||grad I||^2 (eqs. 16-17, divided by N)."""
+    gu, gv = image_gradient(image)
+    gu, gv = crop(gu, border), crop(gv, border)
+    return (cv2.norm(gu, cv2.NORM_L2SQR) + cv2.norm(gv, cv2.NORM_L2SQR)) / gu.size
+
+
+def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int = 10) -> NDArray[np.float32]:
+    """L_I = -grad(I) L_x (eqs. 8-12) for every feature pixel, columns (vx, vy, vz, wx, wy, wz).
+
+    Row order is ViSP's (i outer, j inner). The vz column is included for the intensity-only
+    baseline; the hybrid law drops it.
+    """
+    gu, gv = crop(gu, border), crop(gv, border)
+    h, w = gu.shape
+    x = ((np.arange(border, border + w, dtype=np.float64) - k.u0) / k.px).astype(np.float32)[None, :]
+    y = ((np.arange(border, border + h, dtype=np.float64) - k.v0) / k.py).astype(np.float32)[:, None]
+    Ix = gu * np.float32(k.px)
+    Iy = gv * np.float32(k.py)
+    inv_z = np.float32(1.0 / k.depth_m)
+    L = np.empty((6, h, w), np.float32)
+    L[0] = Ix * inv_z
+    L[1] = Iy * inv_z
+    L[2] = -(x * Ix + y * Iy) * inv_z
+    L[3] = -x * y * Ix - (1 + y * y) * Iy
+    L[4] = (1 + x * x) * Ix + x * y * Iy
+    L[5] = x * Iy - y * Ix
+    return L.reshape(6, h * w).T
+
+
+class PhotometricFeature:
+    """Image intensity feature s = I (eq. 6): error e_I = I - I* and interaction matrix L_I (eq. 12).
+
+    ``mode`` picks the image whose gradient builds L_I: the desired one (computed once, as in
+    ViSP's LM example), the current one, or their mean (ViSP's MEAN). ``light_compensation``
+    rescales the current image by mean(I*)/mean(I) before the error, cancelling a global
+    light-level change (our addition; the paper's law has none).
+    """
+
+    def __init__(self, desired: NDArray, intrinsics: Intrinsics, border: int = 10,
+                 mode: InteractionMode = "desired", light_compensation: bool = False):
+        if mode not in ("desired", "current", "mean"):
+            raise ValueError(f"interaction mode must be desired, current or mean, not {mode!r}")
+        self.intrinsics, self.border, self.mode = intrinsics, border, mode
+        self.light_compensation = light_compensation
+        self.desired = np.asarray(desired, np.float32)
+        self._desired_roi = np.ascontiguousarray(crop(self.desired, border)).ravel()
+        self._desired_mean = float(self._desired_roi.mean())
+        self.L_desired = luminance_interaction(*image_gradient(self.desired), intrinsics, border)
+        self._LtL_desired = (self.L_desired.T.astype(np.float64) @ self.L_desired.astype(np.float64))
+
+    @property
+    def size(self) -> int:
+        return self._desired_roi.size
+
+    def compensated(self, image: NDArray) -> NDArray[np.float32]:
+        """The current image as float, light-compensated when enabled."""
+        img = np.asarray(image, np.float32)
+        if not self.light_compensation:
+            return img
+        mean = float(crop(img, self.border).mean())
+        return img * np.float32(self._desired_mean / max(mean, 1e-6))
+
+    def error(self, image: NDArray) -> NDArray[np.float32]:
+        """e_I = I - I* over the feature pixels (eq. 6), grey levels."""
+        return np.ascontiguousarray(crop(self.compensated(image), self.border)).ravel() - self._desired_roi
+
+    def interaction_matrix(self, image: NDArray | None = None) -> NDArray[np.float32]:
+        """L_I (N x 6) for the configured mode; ``image`` is needed for current / mean."""
+        if self.mode == "desired":
+            return self.L_desired
+        if image is None:
+            raise ValueError(f"interaction mode {self.mode!r} needs the current image")
+        L = luminance_interaction(*image_gradient(self.compensated(image)), self.intrinsics, self.border)
+        return L if self.mode == "current" else 0.5 * (L + self.L_desired)
+
+    def normal_equations(self, image: NDArray, e: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
+        """(L^T L, L^T e) in float64, 6x6 and 6: all the control law needs of L_I."""
+        if self.mode == "desired":
+            return self._LtL_desired, (e @ self.L_desired).astype(np.float64)
+        L = self.interaction_matrix(image)
+        return L.T.astype(np.float64) @ L.astype(np.float64), (e @ L).astype(np.float64)
+
+
+def _frequency_grid(h: int, w: int) -> tuple[NDArray, NDArray]:
+    wy = 2 * np.pi * np.fft.fftfreq(h)[:, None]
+    wx = 2 * np.pi * np.fft.rfftfreq(w)[None, :]
+    return wx, wy
+
+
+def _derivative_response_sq(omega: NDArray) -> NDArray:
+    """|D(omega)|^2 of the 7-tap derivative filter."""
+    t = DERIVATIVE_TAPS.astype(np.float64)
+    return (2.0 * (t[4] * np.sin(omega) + t[5] * np.sin(2 * omega) + t[6] * np.sin(3 * omega))) ** 2
+
+
+class DefocusModel:
+    """The Gaussian defocus model of the desired image: G(sigma) and dG/dsigma (eqs. 13-26).
+
+    I(sigma) = I* * f_sigma (eqs. 13, 23) with the Gaussian kernel f of eq. 14. The derivative
+    of eq. 22 uses d f/d sigma (eq. 24) through eqs. 25-26; both are evaluated exactly in the
+    Fourier domain, where f's transfer function is exp(-sigma^2 |w|^2 / 2) and the kernel
+    derivative of eq. 24 becomes -sigma |w|^2 exp(-sigma^2 |w|^2 / 2). The power spectrum of
+    the mirror-extended desired image is binned by |w|^2, so each evaluation is a short sum.
+    ``noise_var_grey2`` (the per-pixel noise variance of I*) is removed from the spectrum so the
+    model describes the scene, not the sensor noise. All values are per feature pixel.
+    """
+
+    N_BINS = 4096
+
+    def __init__(self, desired: NDArray, border: int = 10, noise_var_grey2: float = 0.0):
+        img = crop(np.asarray(desired, np.float64), border - 3)
+        ext = np.block([[img, img[:, ::-1]], [img[::-1, :], img[::-1, ::-1]]])
+        h, w = ext.shape
+        spec = np.abs(np.fft.rfft2(ext - ext.mean())) ** 2
+        spec = np.maximum(spec - noise_var_grey2 * h * w, 0.0)
+        wx, wy = _frequency_grid(h, w)
+        weight = np.full(spec.shape, 2.0)
+        weight[:, 0] = 1.0
+        if w % 2 == 0:
+            weight[:, -1] = 1.0
+        power = spec * weight * (_derivative_response_sq(wx) + _derivative_response_sq(wy)) / (h * w) ** 2
+        w2 = (wx**2 + wy**2).ravel()
+        edges = np.linspace(0.0, w2.max() * (1 + 1e-9), self.N_BINS + 1)
+        idx = np.digitize(w2, edges) - 1
+        p = power.ravel()
+        self._power = np.bincount(idx, weights=p, minlength=self.N_BINS)
+        sums = np.bincount(idx, weights=p * w2, minlength=self.N_BINS)
+        self._w2 = np.where(self._power > 0, sums / np.maximum(self._power, 1e-300), 0.5 * (edges[:-1] + edges[1:]))
+        self.G0 = float(self._power.sum())
+        sig = np.concatenate([[0.0], np.geomspace(1e-3, 400.0, 800)])
+        self._sigma_table = sig
+        self._delta_table = np.array([self.G(s) for s in sig]) - self.G0
+
+    def G(self, sigma_px: float) -> float:
+        """Model G per pixel at blur ``sigma_px`` (eqs. 13, 17)."""
+        return float(self._power @ np.exp(-(sigma_px**2) * self._w2))
+
+    def dG_dsigma(self, sigma_px: float) -> float:
+        """dG/dsigma per pixel (eqs. 22-26), grey^2 px^-2 per px of sigma."""
+        return float(self._power @ (-2.0 * sigma_px * self._w2 * np.exp(-(sigma_px**2) * self._w2)))
+
+    def sigma_from_drop(self, drop: float) -> float:
+        """The blur sigma (px) at which G falls by ``-drop`` below its in-focus value; 0 if drop >= 0."""
+        if drop >= 0.0:
+            return 0.0
+        # _delta_table decreases with sigma: interpolate on the reversed arrays.
+        return float(np.interp(-drop, -self._delta_table, self._sigma_table))
+
+
+def spatial_dG_dsigma(desired: NDArray, sigma_px: float, border: int = 10) -> tuple[float, float]:
+    """Reference evaluation of eqs. 22-26 in the image domain: (G, dG/dsigma) per pixel.
+
+    Convolves I* with the sampled kernel of eq. 14 and with its derivative of eq. 24, then
+    applies eq. 22. Slow; used to check :class:`DefocusModel`.
+    """
+    r = int(np.ceil(5 * sigma_px)) + 1
+    u = np.arange(-r, r + 1, dtype=np.float64)
+    uu, vv = np.meshgrid(u, u)
+    rho2 = uu**2 + vv**2
+    f = np.exp(-rho2 / (2 * sigma_px**2)) / (2 * np.pi * sigma_px**2)
+    df = (rho2 - 2 * sigma_px**2) * sigma_px**-5 * np.exp(-rho2 / (2 * sigma_px**2)) / (2 * np.pi)
+    img = np.asarray(desired, np.float64)
+    blurred = cv2.filter2D(img, cv2.CV_64F, f, borderType=cv2.BORDER_REFLECT)
+    dblur = cv2.filter2D(img, cv2.CV_64F, df, borderType=cv2.BORDER_REFLECT)
+    taps = DERIVATIVE_TAPS.astype(np.float64)
+    one = np.ones(1)
+    gx = crop(cv2.sepFilter2D(blurred, cv2.CV_64F, taps, one), border)
+    gy = crop(cv2.sepFilter2D(blurred, cv2.CV_64F, one, taps), border)
+    dgx = crop(cv2.sepFilter2D(dblur, cv2.CV_64F, taps, one), border)
+    dgy = crop(cv2.sepFilter2D(dblur, cv2.CV_64F, one, taps), border)
+    n = gx.size
+    return float(np.sum(gx**2 + gy**2) / n), float(np.sum(2 * (gx * dgx + gy * dgy)) / n)
+
+
+@dataclass
+class GradientEnergyMeasurement:
+    """One evaluation of the gradient feature: e_G (eq. 18), L_G (eq. 21) and the sigma behind it."""
+
+    G: float
+    e_G: float
+    sigma_px: float
+    L_G: float
+    """dG/dZ in grey^2 px^-2 per metre of stage z, per pixel (eqs. 20-21), sign from the focus side."""
+    distance_m: float
+    """|Z - Z*| implied by sigma (eq. 15): a bound on a sensible z step."""
+
+
+class GradientEnergyFeature:
+    """Gradient energy G (eqs. 16-17), its error e_G (eq. 18) and scalar Jacobian L_G (eqs. 20-26).
+
+    L_G = m dG/dsigma (eq. 21) is evaluated at the sigma where the defocus model reproduces the
+    measured e_G, so e_G / L_G stays finite close to focus. The measured G has the expected
+    white-noise contribution removed (``noise_variance``: per-pixel variance in grey^2 as a
+    function of the mean grey level, i.e. the camera's photon-transfer curve), so e_G does not
+    shift when the light level changes the shot noise.
+    """
+
+    def __init__(self, desired: NDArray, m_px_per_m: float, border: int = 10,
+                 noise_variance: Callable[[float], float] | None = None, desired_frames: int = 1,
+                 light_compensation: bool = False):
+        self.m, self.border = m_px_per_m, border
+        self.noise_variance = noise_variance
+        self.light_compensation = light_compensation
+        desired = np.asarray(desired, np.float32)
+        self._desired_mean = float(crop(desired, border).mean())
+        var = self._noise_var(desired) / max(desired_frames, 1)
+        self.model = DefocusModel(desired, border, var)
+        self.G_desired = gradient_energy(desired, border) - DERIVATIVE_NOISE_GAIN * var
+
+    def _noise_var(self, image: NDArray) -> float:
+        if self.noise_variance is None:
+            return 0.0
+        return float(self.noise_variance(float(crop(image, self.border).mean())))
+
+    def energy(self, image: NDArray) -> float:
+        """G per pixel of ``image`` less the expected noise contribution."""
+        img = np.asarray(image, np.float32)
+        var = self._noise_var(img)
+        if self.light_compensation:
+            scale = self._desired_mean / max(float(crop(img, self.border).mean()), 1e-6)
+            img, var = img * np.float32(scale), var * scale**2
+        return gradient_energy(img, self.border) - DERIVATIVE_NOISE_GAIN * var
+
+    def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
+        """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below."""
+        G = self.energy(image)
+        e_G = G - self.G_desired
+        sigma = self.model.sigma_from_drop(e_G)
+        L_G = side * self.m * self.model.dG_dsigma(sigma)
+        return GradientEnergyMeasurement(G, e_G, sigma, L_G, sigma / self.m)
+
+
+class FocusSide:
+    """Which side of the focal plane the die is on, learnt from how G answers z motion.
+
+    G is symmetric about focus, so dsigma = m dZ (eq. 15) needs the side. Start from a guess,
+    keep z steps to a small probe until G has answered one, and flip the side whenever G moves
+    opposite to L_G's prediction by more than its noise: a step towards focus must raise G.
+    """
+
+    def __init__(self, initial: float = 1.0, probe_m: float = 50e-6):
+        self.side = 1.0 if initial >= 0 else -1.0
+        self.confirmed = False
+        self.probe_m = probe_m
+        self.flips = 0
+
+    def update(self, predicted_dG: float, observed_dG: float, noise_G: float) -> None:
+        """Compare the G change L_G dz predicted for the last z step with the observed one."""
+        if abs(observed_dG) <= 3.0 * noise_G or predicted_dG == 0.0:
+            return
+        if np.sign(observed_dG) == np.sign(predicted_dG):
+            self.confirmed = True
+        else:
+            self.side = -self.side
+            self.flips += 1
+
+    def step_limit(self, distance_m: float) -> float:
+        """Largest z step (m) allowed now: a probe until the side is known, else the DFD distance."""
+        return min(self.probe_m, distance_m) if not self.confirmed else distance_m

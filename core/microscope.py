@@ -1,0 +1,273 @@
+"""Simulated optical microscope: projection, Gaussian defocus, illumination and sensor noise.
+
+The microscope is fixed above the stage (eye-to-hand, paper eq. 4) and looks straight down.
+Frames: F is the stage base frame (z up, origin at the top-plate centre at home); the camera
+frame c has x_c = x_F, y_c = -y_F, z_c = -z_F (optical axis downwards) and its projection
+centre ``projection_distance_m`` above the focal plane. Pixel (i, j) (row, column) maps to
+normalised coordinates x = (j - u0)/px, y = (i - v0)/py as in ViSP.
+
+Defocus follows the paper's linear model (eqs. 13-15): each pixel is blurred by a Gaussian
+PSF (eq. 14) of standard deviation sigma = m |Z - Z_focus| (pixels) taken from the depth Z of
+the die point that pixel sees, so a tilted die blurs unevenly; an in-focus optical blur
+``sigma_optics_px`` (diffraction and pixel aperture) adds in quadrature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from core.geometry import homogeneous, invert, platform_transform
+from core.sample import Die
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Projection and defocus parameters (SI units; sigma in pixels)."""
+
+    width_px: int = 659
+    height_px: int = 494
+    pixel_m: float = 5e-6
+    """Object-space pixel size at the focal plane (the FOV is 3.3 mm x 2.5 mm)."""
+    projection_distance_m: float = 0.1
+    """Projection centre to focal plane: the effective working distance of the perspective model."""
+    defocus_px_per_m: float = 40e3
+    """m of eq. 15: blur sigma grows by 0.04 px per µm of defocus."""
+    focus_offset_m: float = 0.0
+    """Focal plane height above the die's top face at stage home (metres, along z_F)."""
+    sigma_optics_px: float = 0.6
+    background_albedo: float = 0.12
+    """Reflectance of what surrounds the die (the anodised top plate)."""
+
+    @property
+    def px(self) -> float:
+        """Focal length in pixels (ViSP's px = py)."""
+        return self.projection_distance_m / self.pixel_m
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        """(u0, v0) in pixels, ViSP's examples' convention W/2, H/2."""
+        return self.width_px / 2.0, self.height_px / 2.0
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """Basler acA1600-60gm-like sensor (e2v EV76C570, EMVA 1288 data sheet order of magnitude)."""
+
+    full_well_e: float = 10_500.0
+    read_noise_e: float = 11.0
+    exposure_fill: float = 0.8
+    """Fraction of the full well reached by albedo 1 at light level 1."""
+    noise_scale: float = 1.0
+    """1 = the data-sheet noise, 0 = noiseless images."""
+
+    @property
+    def grey_per_e(self) -> float:
+        return 255.0 / self.full_well_e
+
+
+@dataclass(frozen=True)
+class MicroscopeConfig:
+    optics: Optics = field(default_factory=Optics)
+    sensor: Sensor = field(default_factory=Sensor)
+    light_level: float = 1.0
+    ambient: float = 0.0
+    """Stray light as a fraction of full scale, added before the noise."""
+    seed: int = 0
+
+
+class Camera(Protocol):
+    """What the servo needs from a camera (a real Basler driver could implement this)."""
+
+    width: int
+    height: int
+
+    def grab(self) -> NDArray[np.uint8]: ...
+
+
+class Illuminator(Protocol):
+    light_level: float
+
+
+NOISE_BANK_SIZE = 1 << 23
+
+
+def _noise_bank(seed: int) -> NDArray[np.float32]:
+    return np.random.Generator(np.random.SFC64(seed)).standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
+
+
+def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
+    """Gaussian blur of standard deviation ``sigma_px`` (eq. 14), cheap at every scale.
+
+    Below 0.7 px a 3-tap kernel of exactly that variance is used; large sigmas are blurred
+    on an area-downsampled image and upsampled bilinearly (the result is band-limited).
+    """
+    if sigma_px <= 1e-4:
+        return image
+    if sigma_px < 0.7:
+        a = 0.5 * sigma_px**2
+        k = np.array([a, 1.0 - 2.0 * a, a], np.float32)
+        return cv2.sepFilter2D(image, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
+    if sigma_px <= 2.5:
+        return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
+    h, w = image.shape
+    small = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    s_small = np.sqrt(max(sigma_px**2 - (f * f - 1) / 12.0, 0.25)) / f
+    small = cv2.GaussianBlur(small, (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+class SimulatedMicroscope:
+    """Renders the die carried by the stage: pose in, 8-bit grey image out.
+
+    Implements :class:`Camera` (through :meth:`grab`, given a pose source) and
+    :class:`Illuminator`. It knows nothing of control.
+    """
+
+    def __init__(self, die: Die, config: MicroscopeConfig = MicroscopeConfig(), pivot_m=(0.0, 0.0, 0.5e-3)):
+        self.config = config
+        self.die = die
+        self.light_level = config.light_level
+        self.ambient = config.ambient
+        self.noise_scale = config.sensor.noise_scale
+        self.pivot_m = np.asarray(pivot_m, float)
+        o = config.optics
+        self.width, self.height = o.width_px, o.height_px
+        self._texture = self._prefiltered_texture(die, o)
+        px, py = die.pitch_m
+        rows, cols = die.shape
+        # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
+        self._texture_from_die = np.array([[1 / px, 0.0, cols / 2 - 0.5], [0.0, -1 / py, rows / 2 - 0.5], [0.0, 0.0, 1.0]])
+        self._bank = _noise_bank(config.seed)
+        self._rng = np.random.Generator(np.random.PCG64(config.seed))
+        # Camera pose in F: above the focal plane, optical axis down.
+        focus_z = die.spec.thickness_m + o.focus_offset_m
+        self.T_Fc = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, focus_z + o.projection_distance_m]))
+        self.T_cF = invert(self.T_Fc)
+        self.T_PD = homogeneous(np.eye(3), np.array([0.0, 0.0, die.spec.thickness_m]))
+        u0, v0 = o.principal_point
+        self.K = np.array([[o.px, 0.0, u0], [0.0, o.px, v0], [0.0, 0.0, 1.0]])
+        self._corners = np.array([[0, 0], [o.width_px - 1, 0], [0, o.height_px - 1], [o.width_px - 1, o.height_px - 1]], float)
+        grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
+        self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
+
+    @staticmethod
+    def _prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
+        sigma_tex = o.sigma_optics_px * o.pixel_m / die.texel_m
+        return cv2.GaussianBlur(np.ascontiguousarray(die.albedo, np.float32), (0, 0), sigma_tex, borderType=cv2.BORDER_REFLECT)
+
+    # -- geometry ------------------------------------------------------------------------
+    def die_in_camera(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """T_cD: die top-face frame in the camera frame for stage pose ``q`` (m, rad)."""
+        return self.T_cF @ platform_transform(np.asarray(q, float), self.pivot_m) @ self.T_PD
+
+    def image_from_die(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Homography from die-plane metres (a, b) to pixels (u, v)."""
+        return self.K @ np.column_stack([T_cD[:3, 0], T_cD[:3, 1], T_cD[:3, 3]])
+
+    def depth(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Depth Z (m, along the optical axis) of the die point seen at pixels ``uv`` (N x 2)."""
+        n = T_cD[:3, 2]
+        d = n @ T_cD[:3, 3]
+        x = (uv[:, 0] - self.K[0, 2]) / self.K[0, 0]
+        y = (uv[:, 1] - self.K[1, 2]) / self.K[1, 1]
+        return d / (n[0] * x + n[1] * y + n[2])
+
+    def defocus_sigma(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Defocus blur sigma = m |Z - Z_focus| (eq. 15) in pixels at pixels ``uv``."""
+        o = self.config.optics
+        return o.defocus_px_per_m * np.abs(self.depth(T_cD, uv) - o.projection_distance_m)
+
+    def die_covers_view(self, q: NDArray[np.float64]) -> bool:
+        """True when every image corner sees the die's top face."""
+        T = self.die_in_camera(q)
+        Hinv = np.linalg.inv(self.image_from_die(T))
+        ab = np.c_[self._corners, np.ones(4)] @ Hinv.T
+        ab = ab[:, :2] / ab[:, 2:]
+        s = self.die.spec
+        return bool(np.all(np.abs(ab[:, 0]) < s.width_m / 2) and np.all(np.abs(ab[:, 1]) < s.height_m / 2))
+
+    # -- image formation -----------------------------------------------------------------
+    def sharp_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
+        """In-focus reflectance seen by each pixel (perspective warp of the texture)."""
+        o = self.config.optics
+        tex_from_image = self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD))
+        return cv2.warpPerspective(
+            self._texture, tex_from_image, (o.width_px, o.height_px),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=o.background_albedo,
+        )
+
+    def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
+        """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation."""
+        sharp = self.sharp_albedo(T_cD)
+        s_corners = self.defocus_sigma(T_cD, self._corners)
+        lo, hi = float(s_corners.min()), float(s_corners.max())
+        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
+            return gaussian_blur(sharp, 0.5 * (lo + hi))
+        levels = self._sigma_levels(lo, hi)
+        var_map = cv2.resize(
+            self.defocus_sigma(T_cD, self._grid).reshape(13, 17).astype(np.float32) ** 2,
+            (self.width, self.height), interpolation=cv2.INTER_LINEAR,
+        )
+        stack = [gaussian_blur(sharp, s) for s in levels]
+        out = stack[0].copy()
+        for k in range(1, len(levels)):
+            v0, v1 = levels[k - 1] ** 2, levels[k] ** 2
+            w = np.clip((var_map - v0) / (v1 - v0), 0.0, 1.0)
+            out += w * (stack[k] - stack[k - 1])
+        return out
+
+    @staticmethod
+    def _sigma_levels(lo: float, hi: float) -> list[float]:
+        levels = [lo]
+        while levels[-1] < hi:
+            s = levels[-1]
+            levels.append(min(hi, s + max(0.35, 0.2 * s)))
+        return levels
+
+    def expose(self, albedo: NDArray[np.float32]) -> NDArray[np.uint8]:
+        """Light, shot + read noise and 8-bit quantisation of a reflectance image."""
+        sensor = self.config.sensor
+        electrons = albedo * np.float32(self.light_level * sensor.exposure_fill * sensor.full_well_e)
+        electrons += np.float32(self.ambient * sensor.full_well_e)
+        if self.noise_scale > 0:
+            n = electrons.size
+            start = int(self._rng.integers(0, NOISE_BANK_SIZE - n))
+            sign = np.float32(1.0 if self._rng.random() < 0.5 else -1.0)
+            std = cv2.sqrt(np.maximum(electrons, 0.0) + np.float32(sensor.read_noise_e**2))
+            std *= np.float32(self.noise_scale) * sign
+            electrons += std * self._bank[start : start + n].reshape(electrons.shape)
+        grey = electrons * np.float32(sensor.grey_per_e)
+        np.clip(grey, 0.0, 255.0, out=grey)
+        grey += np.float32(0.5)
+        return grey.astype(np.uint8)
+
+    def render(self, q: NDArray[np.float64]) -> NDArray[np.uint8]:
+        """One call: stage pose (m, rad) in, 659x494 uint8 image out."""
+        return self.expose(self.defocused_albedo(self.die_in_camera(q)))
+
+    def noise_std_grey(self, grey: NDArray) -> NDArray:
+        """Expected temporal noise std (grey levels) at a given mean grey level (photon transfer)."""
+        s = self.config.sensor
+        return self.noise_scale * np.sqrt(np.maximum(grey, 0) * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2)
+
+    def with_optics(self, **changes) -> "SimulatedMicroscope":
+        cfg = replace(self.config, optics=replace(self.config.optics, **changes))
+        return SimulatedMicroscope(self.die, cfg, self.pivot_m)
+
+
+class StageCamera:
+    """Adapter: a :class:`Camera` whose image follows a stage's reported pose."""
+
+    def __init__(self, microscope: SimulatedMicroscope, stage):
+        self.microscope, self.stage = microscope, stage
+        self.width, self.height = microscope.width, microscope.height
+
+    def grab(self) -> NDArray[np.uint8]:
+        return self.microscope.render(self.stage.pose())

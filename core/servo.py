@@ -1,0 +1,339 @@
+"""The servo runner: stage pose -> microscope image -> features -> control law -> stage command.
+
+A trial is steppable one iteration at a time; between iterations the desired pose, the gains,
+the light level and the noise may change (the web lab drives it this way). Stop rules use only
+what a real set-up observes (images, the stage's reported pose, the control law's estimates);
+the simulator's true pose is used only to report the error.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Iterator, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.control import (Gains, HybridLaw, IntensityLaw, feature_to_stage_jacobian,
+                          joint_normal_equations)
+from core.features import (DERIVATIVE_NOISE_GAIN, FocusSide, GradientEnergyFeature,
+                           InteractionMode, Intrinsics, PhotometricFeature, crop)
+from core.geometry import rotvec_from_rotation
+from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
+from core.sample import Die, procedural_die
+from core.stage import SimulatedHexapod, UnreachablePose
+
+Method = Literal["hybrid", "intensity"]
+Array = NDArray[np.float64]
+UM, DEG = 1e-6, math.pi / 180.0
+POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
+"""Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """Convergence and divergence tests on observable quantities only."""
+
+    tolerance: tuple[float, ...] = (0.01e-6, 0.01e-6, 0.01e-6, 2e-6, 2e-6, 1e-6)
+    """Remaining-error tolerance per axis (m, rad) below which an axis counts as converged."""
+    noise_sigmas: float = 3.0
+    """An axis whose remaining error is within this many noise stds also counts as converged."""
+    window: int = 5
+    """Consecutive iterations every axis must be converged for."""
+    min_iterations: int = 10
+    divergence_ratio: float = 3.0
+    divergence_window: int = 20
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """Everything that defines a trial. Poses are stage poses (m, rad)."""
+
+    desired: tuple[float, ...] = (0.0,) * 6
+    start_offset: tuple[float, ...] = (0.0,) * 6
+    method: Method = "hybrid"
+    gains: Gains = field(default_factory=Gains)
+    noise: float = 1.0
+    light_level: float = 1.0
+    light_steps: tuple[tuple[int, float], ...] = ()
+    max_iterations: int = 400
+    seed: int = 0
+    interaction: InteractionMode = "desired"
+    light_compensation: bool = True
+    desired_frames: int = 8
+    width_px: int = 659
+    height_px: int = 494
+    stop: StopRule = field(default_factory=StopRule)
+    scenario: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.method not in ("hybrid", "intensity"):
+            raise ValueError(f"method must be hybrid or intensity, not {self.method!r}")
+        for name in ("desired", "start_offset"):
+            v = np.asarray(getattr(self, name), float)
+            if v.shape != (6,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be 6 finite numbers (x, y, z, rx, ry, rz)")
+        if not (math.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError("noise must be a finite number >= 0")
+        if not (math.isfinite(self.light_level) and self.light_level > 0):
+            raise ValueError("light level must be a finite number > 0")
+        for it, level in self.light_steps:
+            if it < 0 or not (math.isfinite(level) and level > 0):
+                raise ValueError(f"light step {it}:{level} needs an iteration >= 0 and a level > 0")
+        if self.max_iterations < 1:
+            raise ValueError("max iterations must be >= 1")
+        if self.width_px < 64 or self.height_px < 64:
+            raise ValueError("image size must be at least 64x64")
+
+    @property
+    def start(self) -> Array:
+        return np.asarray(self.desired, float) + np.asarray(self.start_offset, float)
+
+
+@dataclass
+class IterationRecord:
+    """One iteration. Velocities in m/s, rad/s; pose error in µm and degrees (camera frame)."""
+
+    iteration: int
+    v: tuple[float, ...]
+    error_um_deg: tuple[float, ...]
+    eI_per_pixel: float
+    """sum(e_I^2) / N, grey^2."""
+    eG_per_pixel: float
+    """|e_G| per pixel, grey^2 / px^2."""
+    G_per_pixel: float
+    sigma_px: float
+    focus_side: float
+    light_level: float
+    render_ms: float
+    features_ms: float
+    control_ms: float
+    pose: tuple[float, ...]
+
+    FIELDS = ("iteration", "vx", "vy", "vz", "wx", "wy", "wz", "x_um", "y_um", "z_um", "rx_deg", "ry_deg",
+              "rz_deg", "eI_per_pixel", "eG_per_pixel", "G_per_pixel", "sigma_px", "focus_side", "light_level",
+              "render_ms", "features_ms", "control_ms", "q_x", "q_y", "q_z", "q_rx", "q_ry", "q_rz")
+
+    def row(self) -> list[float]:
+        return [self.iteration, *self.v, *self.error_um_deg, self.eI_per_pixel, self.eG_per_pixel,
+                self.G_per_pixel, self.sigma_px, self.focus_side, self.light_level, self.render_ms,
+                self.features_ms, self.control_ms, *self.pose]
+
+
+def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
+    die = die if die is not None else procedural_die()
+    optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px)
+    mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
+                          light_level=config.light_level, seed=config.seed)
+    return SimulatedMicroscope(die, mc)
+
+
+class ServoRunner:
+    """Runs one trial; ``step()`` performs one iteration and returns its record."""
+
+    def __init__(self, config: TrialConfig, die: Die | None = None, microscope: SimulatedMicroscope | None = None):
+        self.microscope = microscope if microscope is not None else build_microscope(config, die)
+        self.stage = SimulatedHexapod()
+        self.microscope.pivot_m = np.asarray(self.stage.pivot, float)
+        self.config = config
+        self.reset(config)
+
+    # -- set-up -------------------------------------------------------------------------
+    def reset(self, config: TrialConfig | None = None) -> None:
+        """Start a new trial: move to the start pose, record the desired image and features."""
+        config = config or self.config
+        for pose, what in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
+            ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
+            if not ok:
+                raise UnreachablePose(f"{what} pose is outside the stage's reach: {why}")
+        self.config = config
+        m = self.microscope
+        m.noise_scale = config.noise
+        m.light_level = config.light_level
+        m._rng = np.random.Generator(np.random.PCG64(config.seed))
+        self.gains = config.gains
+        self.iteration = 0
+        self.records: list[IterationRecord] = []
+        self.stop_reason: str | None = None
+        self.converged = False
+        self._converged_streak = 0
+        self._best_eI = math.inf
+        self._diverging_streak = 0
+        self._prev_G: float | None = None
+        self._prev_pred_dG = 0.0
+        self.focus_side = FocusSide(initial=1.0)
+        self.stage.move_to(np.asarray(config.desired, float))
+        self.set_desired(np.asarray(config.desired, float), move_back=False)
+        self.stage.move_to(config.start)
+        self._light_reference = config.light_level
+        self.trajectory: list[Array] = []
+
+    def set_desired(self, pose: Array, move_back: bool = True) -> None:
+        """Teach a new desired pose: visit it, grab the desired image, come back (m, rad)."""
+        pose = np.asarray(pose, float)
+        ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
+        if not ok:
+            raise UnreachablePose(f"desired pose is outside the stage's reach: {why}")
+        here = self.stage.pose()
+        self.stage.move_to(pose)
+        self.desired_pose = self.stage.pose()
+        frames = [self.microscope.render(self.desired_pose).astype(np.float32) for _ in range(self.config.desired_frames)]
+        self.desired_image = np.mean(frames, axis=0).astype(np.float32)
+        self._build_features()
+        if move_back:
+            self.stage.move_to(here)
+        self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
+        self._converged_streak = 0
+        self.converged = False
+
+    def _build_features(self) -> None:
+        m, cfg = self.microscope, self.config
+        o = m.config.optics
+        u0, v0 = o.principal_point
+        self.intrinsics = Intrinsics(o.px, o.px, u0, v0, o.projection_distance_m)
+        self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
+                                              light_compensation=cfg.light_compensation)
+        self.gradient = GradientEnergyFeature(self.desired_image, o.defocus_px_per_m,
+                                              noise_variance=self._noise_variance,
+                                              desired_frames=cfg.desired_frames,
+                                              light_compensation=cfg.light_compensation)
+        max_rate = np.asarray(self.stage.limits.max_speed, float)
+        self.law = (HybridLaw if cfg.method == "hybrid" else IntensityLaw)(self.gains, max_rate)
+
+    def _noise_variance(self, grey: float) -> float:
+        return float(self.microscope.noise_std_grey(np.float64(grey)) ** 2)
+
+    def set_gains(self, gains: Gains) -> None:
+        self.gains = gains
+        self.law.gains = gains
+
+    def set_light(self, level: float) -> None:
+        if not (math.isfinite(level) and level > 0):
+            raise ValueError("light level must be a finite number > 0")
+        self.microscope.light_level = float(level)
+        self._best_eI = math.inf
+        self._diverging_streak = 0
+
+    @property
+    def done(self) -> bool:
+        return self.stop_reason is not None
+
+    # -- the loop -----------------------------------------------------------------------
+    def pose_error(self) -> Array:
+        """True pose error of the die, camera frame: (x, y, z) µm and rotation vector in degrees."""
+        T = self.microscope.die_in_camera(self.stage.pose())
+        dt = T[:3, 3] - self.T_cD_desired[:3, 3]
+        dr = rotvec_from_rotation(T[:3, :3] @ self.T_cD_desired[:3, :3].T)
+        return np.concatenate([dt / UM, dr / DEG])
+
+    def _stop(self, reason: str, converged: bool = False) -> None:
+        self.stop_reason, self.converged = reason, converged
+
+    def step(self) -> IterationRecord | None:
+        """One servo iteration; returns None once the trial has stopped."""
+        if self.done:
+            return None
+        cfg, k = self.config, self.iteration
+        for it, level in cfg.light_steps:
+            if it == k:
+                self.set_light(level)
+        t0 = time.perf_counter()
+        q = self.stage.pose()
+        image = self.microscope.render(q)
+        t1 = time.perf_counter()
+        e = self.photometric.error(image)
+        LtL, Lte = self.photometric.normal_equations(image, e)
+        eI = float(e @ e) / e.size
+        side = self.focus_side.side
+        meas = self.gradient.measure(image, side)
+        t2 = time.perf_counter()
+        noise_G = self._gradient_noise(meas.G + self.gradient.G_desired, image)
+        if self._prev_G is not None:
+            self.focus_side.update(self._prev_pred_dG, meas.G - self._prev_G, noise_G)
+            if self.focus_side.side != side:
+                meas = self.gradient.measure(image, self.focus_side.side)
+        A = feature_to_stage_jacobian(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
+                                      self.stage.geometry.pose_rate_jacobian(q))
+        H, g = joint_normal_equations(LtL, Lte, A)
+        if isinstance(self.law, HybridLaw):
+            z_limit = self.focus_side.step_limit(meas.distance_m) if meas.sigma_px > 0 else 0.0
+            out = self.law.compute(H, g, meas.e_G, meas.L_G, z_limit, k, eI)
+        else:
+            out = self.law.compute(H, g, k, eI)
+        t3 = time.perf_counter()
+        self._last_image = image
+        self.last_measurement = meas
+        rec = IterationRecord(k, tuple(out.q_dot), tuple(self.pose_error()), eI, abs(meas.e_G), meas.G,
+                              meas.sigma_px, self.focus_side.side, self.microscope.light_level,
+                              (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, tuple(q))
+        self.records.append(rec)
+        self.trajectory.append(self.microscope.die_in_camera(q)[:3, 3].copy())
+        self.iteration += 1
+        if not np.all(np.isfinite(out.q_dot)) or not math.isfinite(eI):
+            self._stop("numerical failure: a non-finite value in the features or the control law")
+            return rec
+        if self._check_stop(out, meas, noise_G, eI):
+            return rec
+        dt = self.gains.dt_s
+        setpoint = q + out.q_dot * dt
+        try:
+            self.stage.move_to(setpoint)
+        except UnreachablePose as exc:
+            self._stop(f"stage refused the move: {exc}")
+            return rec
+        if not self.microscope.die_covers_view(self.stage.pose()):
+            self._stop("diverged: the die is leaving the field of view")
+            return rec
+        self._prev_G = meas.G
+        self._prev_pred_dG = meas.L_G * (self.stage.pose()[2] - q[2])
+        if self.iteration >= cfg.max_iterations:
+            self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
+        return rec
+
+    def _pivot_in_camera(self, q: Array) -> Array:
+        return (self.microscope.T_cF @ np.r_[np.asarray(self.stage.pivot, float) + q[:3], 1.0])[:3]
+
+    def _gradient_noise(self, G_raw: float, image: NDArray) -> float:
+        """Approximate std of G per pixel from sensor noise (cross term dominates)."""
+        var = self._noise_variance(float(crop(image, 10).mean()))
+        n = e_size = (image.shape[0] - 20) * (image.shape[1] - 20)
+        return 2.0 * math.sqrt(max(G_raw, 0.0) * DERIVATIVE_NOISE_GAIN * var / (n / 4.0)) + 1e-12 * e_size
+
+    def _check_stop(self, out, meas, noise_G: float, eI: float) -> bool:
+        rule, k = self.config.stop, self.iteration
+        tol = np.array(rule.tolerance)
+        std = out.remaining_std.copy()
+        if isinstance(self.law, HybridLaw):
+            std[2] = self.gradient.model.sigma_from_drop(-noise_G) / self.gradient.m
+        within = np.abs(out.remaining) <= np.maximum(tol, rule.noise_sigmas * std)
+        self._converged_streak = self._converged_streak + 1 if np.all(within) else 0
+        if self._converged_streak >= rule.window and k >= rule.min_iterations:
+            self._stop("converged: remaining error within tolerance or noise on every axis", converged=True)
+            return True
+        self._best_eI = min(self._best_eI, eI)
+        self._diverging_streak = self._diverging_streak + 1 if eI > rule.divergence_ratio * self._best_eI else 0
+        if self._diverging_streak >= rule.divergence_window:
+            self._stop(f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
+            return True
+        return False
+
+    def run(self) -> Iterator[IterationRecord]:
+        while not self.done:
+            rec = self.step()
+            if rec is not None:
+                yield rec
+
+    def summary(self) -> dict:
+        err = self.records[-1].error_um_deg if self.records else (math.nan,) * 6
+        keys = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
+        return {
+            "converged": self.converged,
+            "iterations": self.iteration,
+            "stop_reason": self.stop_reason,
+            "method": self.config.method,
+            "scenario": self.config.scenario,
+            "final_error": dict(zip(keys, (float(v) for v in err))),
+            "gains": asdict(self.gains),
+        }
