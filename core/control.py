@@ -33,6 +33,16 @@ class Gains:
     mu_switch_iteration: int = 30
     dt_s: float = 0.04
     """Sampling period: the pose setpoint advances by q_dot * dt each iteration."""
+    gate_translation_m: float = 50e-6
+    gate_rotation_rad: float = 0.05 * np.pi / 180
+    """An axis is driven only while the noise std of its estimate is below this (inf = always).
+
+    Under heavy blur the image cannot tell rx, ry from x, y (keystone is a second-order
+    effect); driving them there only lets noise and model error tilt the die.
+    """
+
+    def gate(self) -> Array:
+        return np.array([self.gate_translation_m] * 3 + [self.gate_rotation_rad] * 3)
 
     def __post_init__(self) -> None:
         for name in ("lam", "lam_z", "mu", "mu_final", "dt_s"):
@@ -52,24 +62,73 @@ def levenberg_marquardt_rate(H: Array, g: Array, lam: float, mu: float) -> Array
     return -lam * np.linalg.solve(A, g)
 
 
-def saturate(rate: Array, max_rate: Array) -> Array:
-    """Scale the whole vector by one factor so no component exceeds its limit (ViSP's rule)."""
-    ratio = float(np.max(np.abs(rate) / max_rate))
-    return rate / ratio if ratio > 1.0 else rate
+def observable_axes(H: Array, noise_var: float, gate: Array) -> NDArray[np.bool_]:
+    """Axes whose estimate has a noise std below ``gate`` once the worse axes are held fixed.
 
-
-def feature_to_stage_jacobian(R_cF: Array, p_c_pivot: Array, J_n: Array) -> Array:
-    """A = cV_F J_n(q) (eq. 4): stage pose rates -> object twist in the camera frame.
-
-    ``p_c_pivot`` is the current pivot position in camera coordinates (m), the reference point
-    of J_n's twist. The camera's relative velocity is v = -A q_dot, so J_s = -L_s A.
+    Drops the axis with the largest std / gate ratio and re-evaluates the rest, so an axis
+    that is only ill-determined through its coupling to a dropped one (x through ry) stays.
     """
-    return twist_transform(R_cF, p_c_pivot) @ J_n
+    keep = np.ones(len(gate), bool)
+    while keep.any():
+        idx = np.flatnonzero(keep)
+        std = np.sqrt(np.maximum(np.diag(np.linalg.pinv(H[np.ix_(idx, idx)])) * noise_var, 0.0))
+        ratio = std / gate[idx]
+        worst = int(np.argmax(ratio))
+        if ratio[worst] <= 1.0:
+            break
+        keep[idx[worst]] = False
+    return keep
 
 
-def joint_normal_equations(LtL: Array, Lte: Array, A: Array) -> tuple[Array, Array]:
-    """H = J^T J and J^T e for J = -L A (eqs. 4, 27) from the feature's L^T L and L^T e."""
-    return A.T @ LtL @ A, -(A.T @ Lte)
+def gated_rate(H: Array, g: Array, lam: float, mu: float, observable: NDArray[np.bool_]) -> Array:
+    """Eq. 5 restricted to the ``observable`` axes; the others get zero rate."""
+    q_dot = np.zeros(len(g))
+    idx = np.flatnonzero(observable)
+    if idx.size:
+        q_dot[idx] = levenberg_marquardt_rate(H[np.ix_(idx, idx)], g[idx], lam, mu)
+    return q_dot
+
+
+def saturate(rate: Array, max_rate: Array) -> Array:
+    """Scale translations and rotations, each group by one factor, so none exceeds its limit.
+
+    ViSP scales the whole twist by one factor; far from the goal the Gauss-Newton rotation can
+    be huge and would then freeze the translation, so the two groups are scaled apart.
+    """
+    out = np.array(rate, float)
+    for group in (slice(0, 3), slice(3, 6)):
+        ratio = float(np.max(np.abs(out[group]) / max_rate[group]))
+        if ratio > 1.0:
+            out[group] /= ratio
+    return out
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Eq. 4's chain at the current pose, with the control twist taken at the view centre.
+
+    ``A = cV_F J_n(q)`` maps stage pose rates to the object twist at the camera origin
+    (camera frame); ``T_f`` maps the object twist at the view centre f (the point of the focal
+    plane on the optical axis) to the camera origin. The laws solve for the view-centred twist
+    nu, in which a rotation about the optical axis leaves the image centre fixed and so does
+    not trade off against x, y; the stage then receives q_dot = A^-1 T_f nu.
+    """
+
+    A: Array
+    T_f: Array
+
+    @classmethod
+    def at(cls, R_cF: Array, p_c_pivot: Array, J_n: Array, view_centre_c: Array) -> "Kinematics":
+        """``p_c_pivot``: current pivot in camera coordinates (m), the reference point of J_n's twist."""
+        return cls(twist_transform(R_cF, p_c_pivot) @ J_n, twist_transform(np.eye(3), view_centre_c))
+
+    def normal_equations(self, LtL: Array, Lte: Array) -> tuple[Array, Array]:
+        """H = J^T J and J^T e for J = -L_I T_f (eqs. 4, 27) from the feature's L^T L and L^T e."""
+        return self.T_f.T @ LtL @ self.T_f, -(self.T_f.T @ Lte)
+
+    def stage_rates(self, nu: Array) -> Array:
+        """Stage pose rates (m/s, rad/s) realising the view-centred twist ``nu``."""
+        return np.linalg.solve(self.A, self.T_f @ nu)
 
 
 @dataclass
@@ -77,34 +136,36 @@ class ControlOutput:
     q_dot: Array
     """Stage pose rates (m/s, rad/s), saturated."""
     remaining: Array
-    """Undamped Gauss-Newton estimate of the remaining pose error (m, rad), for stop rules."""
+    """Undamped Gauss-Newton estimate of the remaining error, view-centred twist axes (m, rad)."""
     remaining_std: Array
-    """Noise-level standard deviation of ``remaining`` (from the residual and H^-1)."""
+    """Noise-level standard deviation of ``remaining``: sqrt(noise_var diag(H^-1))."""
 
 
-def _gauss_newton_estimate(H: Array, g: Array, residual_var: float) -> tuple[Array, Array]:
+def _gauss_newton_estimate(H: Array, g: Array, noise_var: float) -> tuple[Array, Array]:
     Hinv = np.linalg.pinv(H)
-    return Hinv @ g, np.sqrt(np.maximum(np.diag(Hinv) * residual_var, 0.0))
+    return Hinv @ g, np.sqrt(np.maximum(np.diag(Hinv) * noise_var, 0.0))
 
 
 class IntensityLaw:
-    """Photometric 6-DoF LM law of the baseline [10]: eq. 5 with J_s = -L_I cV_F J_n (eq. 4)."""
+    """Photometric 6-DoF LM law of the baseline [10]: eq. 5 with J_s = -L_I T_f (eq. 4)."""
 
     def __init__(self, gains: Gains, max_rate: Array):
         self.gains, self.max_rate = gains, np.asarray(max_rate, float)
 
-    def compute(self, H: Array, g: Array, iteration: int, residual_var: float) -> ControlOutput:
+    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, iteration: int, noise_var: float) -> ControlOutput:
         gn = self.gains
-        q_dot = levenberg_marquardt_rate(H, g, gn.lam, gn.mu_at(iteration))
-        remaining, std = _gauss_newton_estimate(H, g, residual_var)
-        return ControlOutput(saturate(q_dot, self.max_rate), remaining, std)
+        H, g = kin.normal_equations(LtL, Lte)
+        remaining, std = _gauss_newton_estimate(H, g, noise_var)
+        nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable_axes(H, noise_var, gn.gate()))
+        return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std)
 
 
 class HybridLaw:
-    """Hybrid law: eq. 5 on the 5 intensity axes (eq. 27), eq. 28 on z.
+    """Hybrid law: eq. 5 on vx, vy, wx, wy, wz from intensity (eq. 27), eq. 28 on z from G.
 
-    The z rate is z_dot = -lam_z e_G / L_G (eq. 28), limited so that one step never exceeds the
-    distance to focus implied by the blur (``z_step_limit_m``, from eq. 15) nor the stage speed.
+    The z rate is z_dot = -lam_z e_G / L_G (eq. 28), limited so that one step never exceeds
+    ``z_step_limit_m`` (from the blur, eq. 15) nor the stage speed. Stage z is the optical axis,
+    so z_dot maps to nu_z = -z_dot alone.
     """
 
     def __init__(self, gains: Gains, max_rate: Array):
@@ -118,17 +179,16 @@ class HybridLaw:
         limit = min(z_step_limit_m / self.gains.dt_s, self.max_rate[2])
         return float(np.clip(z_dot, -limit, limit))
 
-    def compute(self, H: Array, g: Array, e_G: float, L_G: float, z_step_limit_m: float,
-                iteration: int, residual_var: float) -> ControlOutput:
-        gn = self.gains
-        ix = np.ix_(self._axes, self._axes)
-        H5, g5 = H[ix], g[self._axes]
-        q5 = saturate(levenberg_marquardt_rate(H5, g5, gn.lam, gn.mu_at(iteration)), self.max_rate[self._axes])
-        q_dot = np.zeros(6)
-        q_dot[self._axes] = q5
-        q_dot[2] = self.z_rate(e_G, L_G, z_step_limit_m)
-        rem5, std5 = _gauss_newton_estimate(H5, g5, residual_var)
+    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, e_G: float, L_G: float,
+                z_step_limit_m: float, iteration: int, noise_var: float) -> ControlOutput:
+        gn, ax = self.gains, self._axes
+        H, g = kin.normal_equations(LtL, Lte)
+        H5, g5 = H[np.ix_(ax, ax)], g[ax]
         remaining, std = np.zeros(6), np.zeros(6)
-        remaining[self._axes], std[self._axes] = rem5, std5
-        remaining[2] = q_dot[2] / gn.lam_z if gn.lam_z > 0 else 0.0
+        remaining[ax], std[ax] = _gauss_newton_estimate(H5, g5, noise_var)
+        nu = np.zeros(6)
+        nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), observable_axes(H5, noise_var, gn.gate()[ax]))
+        q_dot = saturate(kin.stage_rates(nu), self.max_rate)
+        q_dot[2] += self.z_rate(e_G, L_G, z_step_limit_m)
+        remaining[2] = -q_dot[2] / gn.lam_z if gn.lam_z > 0 else 0.0
         return ControlOutput(q_dot, remaining, std)

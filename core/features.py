@@ -17,6 +17,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from core.defocus import gaussian_blur
+
 DERIVATIVE_TAPS = np.array([-112.0, -913.0, -2047.0, 0.0, 2047.0, 913.0, 112.0], np.float32) / 8418.0
 """Correlation kernel of the 7-tap derivative filter (unit gain on a linear ramp)."""
 DERIVATIVE_NOISE_GAIN = float(2.0 * np.sum(DERIVATIVE_TAPS.astype(np.float64) ** 2))
@@ -91,13 +93,33 @@ class PhotometricFeature:
                  mode: InteractionMode = "desired", light_compensation: bool = False):
         if mode not in ("desired", "current", "mean"):
             raise ValueError(f"interaction mode must be desired, current or mean, not {mode!r}")
-        self.intrinsics, self.border, self.mode = intrinsics, border, mode
+        self.intrinsics, self.base_border, self.mode = intrinsics, border, mode
+        self.border = border
         self.light_compensation = light_compensation
-        self.desired = np.asarray(desired, np.float32)
-        self._desired_roi = np.ascontiguousarray(crop(self.desired, border)).ravel()
+        self.sharp_desired = np.asarray(desired, np.float32)
+        self.blur_px = -1.0
+        self.set_blur(0.0)
+
+    def set_blur(self, sigma_px: float) -> None:
+        """Compare against I* * f_sigma (eq. 13) instead of I*: the defocus-aware reference.
+
+        With the desired image blurred as much as the current one is, e_I measures the
+        misalignment alone and L_I is built from gradients of the same scale, which widens the
+        basin while the die is far from focus. Rebuilt only when sigma moves by > 10 %.
+        """
+        sigma_px = 0.0 if sigma_px < 0.3 else float(sigma_px)
+        if self.blur_px >= 0 and abs(sigma_px - self.blur_px) <= max(0.1 * self.blur_px, 0.15):
+            return
+        self.blur_px = sigma_px
+        # Within ~2 sigma of the frame edge the blurred reference lacks the scene outside the
+        # view that blurs into the current image: leave that band out of the feature.
+        h, w = self.sharp_desired.shape
+        self.border = min(max(self.base_border, int(np.ceil(2.0 * sigma_px))), min(h, w) // 2 - 16)
+        self.desired = gaussian_blur(self.sharp_desired, sigma_px)
+        self._desired_roi = np.ascontiguousarray(crop(self.desired, self.border)).ravel()
         self._desired_mean = float(self._desired_roi.mean())
-        self.L_desired = luminance_interaction(*image_gradient(self.desired), intrinsics, border)
-        self._LtL_desired = (self.L_desired.T.astype(np.float64) @ self.L_desired.astype(np.float64))
+        self.L_desired = luminance_interaction(*image_gradient(self.desired), self.intrinsics, self.border)
+        self._LtL_desired = self.L_desired.T.astype(np.float64) @ self.L_desired.astype(np.float64)
 
     @property
     def size(self) -> int:
@@ -171,16 +193,17 @@ class DefocusModel:
             weight[:, -1] = 1.0
         power = spec * weight * (_derivative_response_sq(wx) + _derivative_response_sq(wy)) / (h * w) ** 2
         w2 = (wx**2 + wy**2).ravel()
-        edges = np.linspace(0.0, w2.max() * (1 + 1e-9), self.N_BINS + 1)
-        idx = np.digitize(w2, edges) - 1
+        # Log-spaced bins: heavy blur keeps only the lowest frequencies, which need fine bins.
+        edges = np.geomspace(max(w2[w2 > 0].min(), 1e-12) * 0.999, w2.max() * 1.001, self.N_BINS)
+        idx = np.clip(np.searchsorted(edges, w2), 0, self.N_BINS - 1)
         p = power.ravel()
         self._power = np.bincount(idx, weights=p, minlength=self.N_BINS)
         sums = np.bincount(idx, weights=p * w2, minlength=self.N_BINS)
-        self._w2 = np.where(self._power > 0, sums / np.maximum(self._power, 1e-300), 0.5 * (edges[:-1] + edges[1:]))
+        self._w2 = np.where(self._power > 0, sums / np.maximum(self._power, 1e-300), edges)
         self.G0 = float(self._power.sum())
         sig = np.concatenate([[0.0], np.geomspace(1e-3, 400.0, 800)])
         self._sigma_table = sig
-        self._delta_table = np.array([self.G(s) for s in sig]) - self.G0
+        self._ratio_table = np.array([self.G(s) for s in sig]) / self.G0
 
     def G(self, sigma_px: float) -> float:
         """Model G per pixel at blur ``sigma_px`` (eqs. 13, 17)."""
@@ -190,12 +213,12 @@ class DefocusModel:
         """dG/dsigma per pixel (eqs. 22-26), grey^2 px^-2 per px of sigma."""
         return float(self._power @ (-2.0 * sigma_px * self._w2 * np.exp(-(sigma_px**2) * self._w2)))
 
-    def sigma_from_drop(self, drop: float) -> float:
-        """The blur sigma (px) at which G falls by ``-drop`` below its in-focus value; 0 if drop >= 0."""
-        if drop >= 0.0:
+    def sigma_from_ratio(self, ratio: float) -> float:
+        """The blur sigma (px) at which G(sigma) / G(0) equals ``ratio``; 0 for ratio >= 1."""
+        if ratio >= 1.0:
             return 0.0
-        # _delta_table decreases with sigma: interpolate on the reversed arrays.
-        return float(np.interp(-drop, -self._delta_table, self._sigma_table))
+        # The table decreases with sigma: interpolate on the reversed order.
+        return float(np.interp(-ratio, -self._ratio_table, self._sigma_table))
 
 
 def spatial_dG_dsigma(desired: NDArray, sigma_px: float, border: int = 10) -> tuple[float, float]:
@@ -273,20 +296,40 @@ class GradientEnergyFeature:
         return gradient_energy(img, self.border) - DERIVATIVE_NOISE_GAIN * var
 
     def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
-        """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below."""
+        """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below.
+
+        sigma is found where the model's relative drop G(sigma)/G(0) matches G/G*, which
+        cancels the model's small absolute bias (image border, mirror extension); L_G is
+        scaled by G*/G(0) to the measured units.
+        """
         G = self.energy(image)
         e_G = G - self.G_desired
-        sigma = self.model.sigma_from_drop(e_G)
-        L_G = side * self.m * self.model.dG_dsigma(sigma)
+        scale = self.G_desired / self.model.G0
+        sigma = self.model.sigma_from_ratio(G / self.G_desired)
+        L_G = side * self.m * scale * self.model.dG_dsigma(sigma)
         return GradientEnergyMeasurement(G, e_G, sigma, L_G, sigma / self.m)
+
+    def noise(self, image: NDArray) -> float:
+        """Approximate std of one G-per-pixel measurement caused by sensor noise.
+
+        Two terms: the cross term 2 sum(grad I . grad n) / N and the fluctuation of the
+        noise floor sum(|grad n|^2) / N, with an effective N/4 for the filter's correlation.
+        """
+        var = self._noise_var(np.asarray(image, np.float32))
+        n_eff = (image.shape[0] - 2 * self.border) * (image.shape[1] - 2 * self.border) / 4.0
+        g = max(self.G_desired, 0.0)
+        floor = DERIVATIVE_NOISE_GAIN * var
+        return float(np.sqrt((4.0 * g * floor / 2.0 + 2.0 * floor**2) / n_eff))
 
 
 class FocusSide:
     """Which side of the focal plane the die is on, learnt from how G answers z motion.
 
-    G is symmetric about focus, so dsigma = m dZ (eq. 15) needs the side. Start from a guess,
-    keep z steps to a small probe until G has answered one, and flip the side whenever G moves
+    G is symmetric about focus, so dsigma = m dZ (eq. 15) needs the side. Start from a prior,
+    keep z steps to a small probe until G has answered, and flip the side whenever G has moved
     opposite to L_G's prediction by more than its noise: a step towards focus must raise G.
+    Changes are accumulated from a reference until they are significant, so slow changes far
+    from focus are still seen.
     """
 
     def __init__(self, initial: float = 1.0, probe_m: float = 50e-6):
@@ -294,17 +337,36 @@ class FocusSide:
         self.confirmed = False
         self.probe_m = probe_m
         self.flips = 0
+        self._ref_G: float | None = None
+        self._predicted = 0.0
 
-    def update(self, predicted_dG: float, observed_dG: float, noise_G: float) -> None:
-        """Compare the G change L_G dz predicted for the last z step with the observed one."""
-        if abs(observed_dG) <= 3.0 * noise_G or predicted_dG == 0.0:
-            return
-        if np.sign(observed_dG) == np.sign(predicted_dG):
-            self.confirmed = True
-        else:
+    def update(self, G: float, predicted_dG: float, noise_G: float) -> bool:
+        """Feed the current G and the change L_G dz predicted for the step just made.
+
+        Returns True when the side flipped.
+        """
+        if self._ref_G is None:
+            self._ref_G, self._predicted = G, 0.0
+            return False
+        self._predicted += predicted_dG
+        observed = G - self._ref_G
+        if abs(observed) <= 3.0 * np.sqrt(2.0) * noise_G or self._predicted == 0.0:
+            return False
+        flipped = bool(np.sign(observed) != np.sign(self._predicted))
+        if flipped:
             self.side = -self.side
             self.flips += 1
+        else:
+            self.confirmed = True
+        self._ref_G, self._predicted = G, 0.0
+        return flipped
 
     def step_limit(self, distance_m: float) -> float:
-        """Largest z step (m) allowed now: a probe until the side is known, else the DFD distance."""
-        return min(self.probe_m, distance_m) if not self.confirmed else distance_m
+        """Largest z step (m) allowed now: a probe until the side is known, else ``distance_m``.
+
+        The probe grows with the blur (a tenth of the distance, up to twice ``probe_m``) so that
+        G changes measurably far from focus.
+        """
+        if self.confirmed:
+            return distance_m
+        return min(max(self.probe_m, min(0.1 * distance_m, 2 * self.probe_m)), distance_m)

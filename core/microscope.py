@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from core.defocus import gaussian_blur
 from core.geometry import homogeneous, invert, platform_transform
 from core.sample import Die
 
@@ -98,28 +99,6 @@ NOISE_BANK_SIZE = 1 << 23
 
 def _noise_bank(seed: int) -> NDArray[np.float32]:
     return np.random.Generator(np.random.SFC64(seed)).standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
-
-
-def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
-    """Gaussian blur of standard deviation ``sigma_px`` (eq. 14), cheap at every scale.
-
-    Below 0.7 px a 3-tap kernel of exactly that variance is used; large sigmas are blurred
-    on an area-downsampled image and upsampled bilinearly (the result is band-limited).
-    """
-    if sigma_px <= 1e-4:
-        return image
-    if sigma_px < 0.7:
-        a = 0.5 * sigma_px**2
-        k = np.array([a, 1.0 - 2.0 * a, a], np.float32)
-        return cv2.sepFilter2D(image, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
-    if sigma_px <= 2.5:
-        return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
-    f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
-    h, w = image.shape
-    small = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
-    s_small = np.sqrt(max(sigma_px**2 - (f * f - 1) / 12.0, 0.25)) / f
-    small = cv2.GaussianBlur(small, (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 class SimulatedMicroscope:
@@ -253,9 +232,10 @@ class SimulatedMicroscope:
         return self.expose(self.defocused_albedo(self.die_in_camera(q)))
 
     def noise_std_grey(self, grey: NDArray) -> NDArray:
-        """Expected temporal noise std (grey levels) at a given mean grey level (photon transfer)."""
+        """Expected noise std (grey levels) at a mean grey level: photon transfer plus 8-bit quantisation."""
         s = self.config.sensor
-        return self.noise_scale * np.sqrt(np.maximum(grey, 0) * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2)
+        temporal = self.noise_scale**2 * (np.maximum(grey, 0) * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2)
+        return np.sqrt(temporal + 1.0 / 12.0)
 
     def with_optics(self, **changes) -> "SimulatedMicroscope":
         cfg = replace(self.config, optics=replace(self.config.optics, **changes))

@@ -258,6 +258,15 @@ _BLOCK_MIN_UM, _BLOCK_MAX_UM = 500.0, 3000.0
 _LEVEL_MIN, _LEVEL_MAX, _LEVEL_CONTRAST = 0.16, 0.84, 0.22
 
 
+def _ring_um(spec: DieSpec) -> float:
+    """Width of the pad-ring frame (um); dies under 1.65 mm get a narrower plain frame."""
+    return min(_PAD_RING_UM, 0.2e6 * min(spec.width_m, spec.height_m))
+
+
+def _has_pad_ring(spec: DieSpec) -> bool:
+    return _ring_um(spec) >= _PAD_RING_UM
+
+
 def _guillotine(rng, rect, gaps_out, leaves_out, depth=0):
     v0, u0, v1, u1 = rect
     h, w = v1 - v0, u1 - u0
@@ -371,7 +380,7 @@ def _floorplan(spec: DieSpec):
     """Random floorplan in texture micrometres; depends on the seed and die size only."""
     rng = np.random.default_rng([spec.seed, _STREAM_LAYOUT])
     H, W = spec.height_m * 1e6, spec.width_m * 1e6
-    ring = min(_PAD_RING_UM, 0.2 * min(H, W))
+    ring = _ring_um(spec)
     core = (ring, ring, H - ring, W - ring)
     gaps: list[_Gap] = []
     rects: list[tuple] = []
@@ -600,7 +609,7 @@ def _paint_channels(img, gaps, spec, px):
 
 def _paint_traces(img, spec, px, rng):
     H, W = img.shape
-    ring = px(_PAD_RING_UM)
+    ring = px.pos(_ring_um(spec))
     for _ in range(int(rng.integers(18, 30))):
         side = int(rng.integers(0, 4))
         t = px(rng.uniform(10.0, 30.0))
@@ -631,9 +640,9 @@ def _paint_traces(img, spec, px, rng):
 
 def _paint_pad_ring(img, spec, px, rng):
     H, W = img.shape
-    ring = px(_PAD_RING_UM)
-    if 2 * ring >= min(H, W):
+    if not _has_pad_ring(spec):
         return
+    ring = px.pos(_PAD_RING_UM)
     # IO cells band (logic-like), drawn per side
     io0, io1 = px(180.0), ring
     band = io1 - io0
@@ -695,6 +704,11 @@ def _paint_pad_ring(img, spec, px, rng):
             pos += along + (pitch - pad)
 
 
+def _randint(rng, lo: int, hi: int) -> int:
+    """Uniform integer in [lo, hi) or the midpoint when the range is empty (tiny dies)."""
+    return int(rng.integers(lo, hi)) if hi > lo else (lo + hi) // 2
+
+
 def _cross(img, r, c, px, rng):
     box, arm, t = px(rng.uniform(180.0, 260.0)), px(rng.uniform(60.0, 100.0)), px(12.0)
     cv2.rectangle(img, (c - box // 2, r - box // 2), (c + box // 2, r + box // 2), 0.08, -1)
@@ -713,9 +727,9 @@ def _cross(img, r, c, px, rng):
 
 def _paint_marks(img, spec, px, rng, blocks):
     H, W = img.shape
-    ring = px(_PAD_RING_UM)
+    ring = px.pos(_ring_um(spec))
     corner = ring // 2
-    if 2 * ring < min(H, W):
+    if _has_pad_ring(spec):
         # corner alignment crosses (3 corners) and the die name in the 4th corner region
         for r, c in ((corner, corner), (corner, W - corner), (H - corner, W - corner)):
             _cross(img, r, c, px, rng)
@@ -725,8 +739,8 @@ def _paint_marks(img, spec, px, rng, blocks):
         _put_text(img, text, (px(80.0), H - px(98.0)), fs, 0.9, thick)
     # crosses inside routing channels / blocks at a few random places
     for _ in range(int(rng.integers(3, 7))):
-        r = int(rng.integers(ring + px(200.0), max(ring + px(201.0), H - ring - px(200.0))))
-        c = int(rng.integers(ring + px(200.0), max(ring + px(201.0), W - ring - px(200.0))))
+        r = _randint(rng, ring + px(200.0), H - ring - px(200.0))
+        c = _randint(rng, ring + px(200.0), W - ring - px(200.0))
         _cross(img, r, c, px, rng)
     # a big chip title and a copyright line in random blocks
     if blocks:
@@ -759,13 +773,25 @@ def _add_grain(img, spec, px):
     img += 0.03 * shade
 
 
-@functools.lru_cache(maxsize=4)
 def procedural_die(spec: DieSpec = DieSpec()) -> Die:
     """Deterministic procedural chip texture for ``spec`` (cached per spec; read-only array).
 
-    The result depends only on ``spec`` (seed included).  See the module docstring for the
-    content; albedo values are in [ALBEDO_MIN, ALBEDO_MAX].
+    The result depends only on ``spec`` (seed included): equal specs return the same cached
+    :class:`Die` object (an LRU cache of the last 4 specs).  See the module docstring for
+    the content; albedo values are in [ALBEDO_MIN, ALBEDO_MAX].
     """
+    if not isinstance(spec, DieSpec):
+        raise TypeError(f"spec must be a DieSpec, got {type(spec).__name__}")
+    return _procedural_die_cached(spec)
+
+
+@functools.lru_cache(maxsize=4)
+def _procedural_die_cached(spec: DieSpec) -> Die:
+    return _generate(spec)
+
+
+def _generate(spec: DieSpec) -> Die:
+    """Uncached generator behind :func:`procedural_die`."""
     rows, cols = spec.texture_shape
     px = _Px(spec.texel_m * 1e6)
     blocks, gaps, _ = _floorplan(spec)

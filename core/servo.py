@@ -16,10 +16,9 @@ from typing import Iterator, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from core.control import (Gains, HybridLaw, IntensityLaw, feature_to_stage_jacobian,
-                          joint_normal_equations)
-from core.features import (DERIVATIVE_NOISE_GAIN, FocusSide, GradientEnergyFeature,
-                           InteractionMode, Intrinsics, PhotometricFeature, crop)
+from core.control import Gains, HybridLaw, IntensityLaw, Kinematics
+from core.features import (FocusSide, GradientEnergyFeature,
+                           InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.sample import Die, procedural_die
@@ -62,6 +61,8 @@ class TrialConfig:
     seed: int = 0
     interaction: InteractionMode = "desired"
     light_compensation: bool = True
+    defocus_aware: bool = True
+    """Hybrid only: compare with the desired image blurred to the estimated sigma (eq. 13)."""
     desired_frames: int = 8
     width_px: int = 659
     height_px: int = 494
@@ -155,18 +156,19 @@ class ServoRunner:
         m._rng = np.random.Generator(np.random.PCG64(config.seed))
         self.gains = config.gains
         self.iteration = 0
+        self.last_image: NDArray[np.uint8] | None = None
         self.records: list[IterationRecord] = []
         self.stop_reason: str | None = None
         self.converged = False
         self._converged_streak = 0
         self._best_eI = math.inf
         self._diverging_streak = 0
-        self._prev_G: float | None = None
         self._prev_pred_dG = 0.0
-        self.focus_side = FocusSide(initial=1.0)
         self.stage.move_to(np.asarray(config.desired, float))
         self.set_desired(np.asarray(config.desired, float), move_back=False)
         self.stage.move_to(config.start)
+        # Prior for the focus side: the focus is set near the middle of the z travel.
+        self.focus_side = FocusSide(initial=1.0 if self.stage.pose()[2] >= 0 else -1.0)
         self._light_reference = config.light_level
         self.trajectory: list[Array] = []
 
@@ -193,6 +195,7 @@ class ServoRunner:
         o = m.config.optics
         u0, v0 = o.principal_point
         self.intrinsics = Intrinsics(o.px, o.px, u0, v0, o.projection_distance_m)
+        self._view_centre = np.array([0.0, 0.0, o.projection_distance_m])
         self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
                                               light_compensation=cfg.light_compensation)
         self.gradient = GradientEnergyFeature(self.desired_image, o.defocus_px_per_m,
@@ -215,6 +218,12 @@ class ServoRunner:
         self.microscope.light_level = float(level)
         self._best_eI = math.inf
         self._diverging_streak = 0
+
+    def error_image(self) -> NDArray[np.float32] | None:
+        """I - I* of the last grabbed image (grey levels, full frame), light-compensated as the feature is."""
+        if self.last_image is None:
+            return None
+        return self.photometric.compensated(self.last_image) - self.desired_image
 
     @property
     def done(self) -> bool:
@@ -243,27 +252,27 @@ class ServoRunner:
         q = self.stage.pose()
         image = self.microscope.render(q)
         t1 = time.perf_counter()
+        side = self.focus_side.side
+        meas = self.gradient.measure(image, side)
+        if cfg.method == "hybrid" and cfg.defocus_aware:
+            self.photometric.set_blur(meas.sigma_px)
         e = self.photometric.error(image)
         LtL, Lte = self.photometric.normal_equations(image, e)
         eI = float(e @ e) / e.size
-        side = self.focus_side.side
-        meas = self.gradient.measure(image, side)
         t2 = time.perf_counter()
-        noise_G = self._gradient_noise(meas.G + self.gradient.G_desired, image)
-        if self._prev_G is not None:
-            self.focus_side.update(self._prev_pred_dG, meas.G - self._prev_G, noise_G)
-            if self.focus_side.side != side:
-                meas = self.gradient.measure(image, self.focus_side.side)
-        A = feature_to_stage_jacobian(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
-                                      self.stage.geometry.pose_rate_jacobian(q))
-        H, g = joint_normal_equations(LtL, Lte, A)
+        noise_G = self.gradient.noise(image)
+        if self.focus_side.update(meas.G, self._prev_pred_dG, noise_G):
+            meas = self.gradient.measure(image, self.focus_side.side)
+        kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
+                            self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
+        noise_var = self._noise_variance(float(image.mean()))
         if isinstance(self.law, HybridLaw):
-            z_limit = self.focus_side.step_limit(meas.distance_m) if meas.sigma_px > 0 else 0.0
-            out = self.law.compute(H, g, meas.e_G, meas.L_G, z_limit, k, eI)
+            z_limit = self.focus_side.step_limit(self.gains.lam_z * self.gains.dt_s * meas.distance_m)
+            out = self.law.compute(kin, LtL, Lte, meas.e_G, meas.L_G, z_limit, k, noise_var)
         else:
-            out = self.law.compute(H, g, k, eI)
+            out = self.law.compute(kin, LtL, Lte, k, noise_var)
         t3 = time.perf_counter()
-        self._last_image = image
+        self.last_image = image
         self.last_measurement = meas
         rec = IterationRecord(k, tuple(out.q_dot), tuple(self.pose_error()), eI, abs(meas.e_G), meas.G,
                               meas.sigma_px, self.focus_side.side, self.microscope.light_level,
@@ -286,7 +295,6 @@ class ServoRunner:
         if not self.microscope.die_covers_view(self.stage.pose()):
             self._stop("diverged: the die is leaving the field of view")
             return rec
-        self._prev_G = meas.G
         self._prev_pred_dG = meas.L_G * (self.stage.pose()[2] - q[2])
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
@@ -295,18 +303,12 @@ class ServoRunner:
     def _pivot_in_camera(self, q: Array) -> Array:
         return (self.microscope.T_cF @ np.r_[np.asarray(self.stage.pivot, float) + q[:3], 1.0])[:3]
 
-    def _gradient_noise(self, G_raw: float, image: NDArray) -> float:
-        """Approximate std of G per pixel from sensor noise (cross term dominates)."""
-        var = self._noise_variance(float(crop(image, 10).mean()))
-        n = e_size = (image.shape[0] - 20) * (image.shape[1] - 20)
-        return 2.0 * math.sqrt(max(G_raw, 0.0) * DERIVATIVE_NOISE_GAIN * var / (n / 4.0)) + 1e-12 * e_size
-
     def _check_stop(self, out, meas, noise_G: float, eI: float) -> bool:
         rule, k = self.config.stop, self.iteration
         tol = np.array(rule.tolerance)
         std = out.remaining_std.copy()
         if isinstance(self.law, HybridLaw):
-            std[2] = self.gradient.model.sigma_from_drop(-noise_G) / self.gradient.m
+            std[2] = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / self.gradient.m
         within = np.abs(out.remaining) <= np.maximum(tol, rule.noise_sigmas * std)
         self._converged_streak = self._converged_streak + 1 if np.all(within) else 0
         if self._converged_streak >= rule.window and k >= rule.min_iterations:

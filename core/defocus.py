@@ -1,0 +1,29 @@
+"""The Gaussian defocus kernel of eq. 14, applied to images at any blur level."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+
+def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
+    """Gaussian blur of standard deviation ``sigma_px`` (eq. 14), cheap at every scale.
+
+    Below 0.7 px a 3-tap kernel of exactly that variance is used; large sigmas are blurred
+    on an area-downsampled image and upsampled bilinearly (the result is band-limited).
+    """
+    if sigma_px <= 1e-4:
+        return image
+    if sigma_px < 0.7:
+        a = 0.5 * sigma_px**2
+        k = np.array([a, 1.0 - 2.0 * a, a], np.float32)
+        return cv2.sepFilter2D(image, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
+    if sigma_px <= 2.5:
+        return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
+    h, w = image.shape
+    small = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    s_small = np.sqrt(max(sigma_px**2 - (f * f - 1) / 12.0, 0.25)) / f
+    small = cv2.GaussianBlur(small, (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
