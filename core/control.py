@@ -172,15 +172,16 @@ class HybridLaw:
         self.gains, self.max_rate = gains, np.asarray(max_rate, float)
         self._axes = np.array(INTENSITY_AXES)
 
-    def z_rate(self, e_G: float, L_G: float, z_step_limit_m: float) -> float:
-        if L_G == 0.0 or not np.isfinite(L_G):
+    def z_rate(self, z_offset_m: float, z_step_limit_m: float) -> float:
+        """Eq. 28 as z_dot = -lam_z dZ with dZ = e_G / L_G (or the focus-peak estimate), clipped."""
+        if not np.isfinite(z_offset_m):
             return 0.0
-        z_dot = -self.gains.lam_z * e_G / L_G
         limit = min(z_step_limit_m / self.gains.dt_s, self.max_rate[2])
-        return float(np.clip(z_dot, -limit, limit))
+        return float(np.clip(-self.gains.lam_z * z_offset_m, -limit, limit))
 
-    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, e_G: float, L_G: float,
+    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, z_offset_m: float,
                 z_step_limit_m: float, iteration: int, noise_var: float) -> ControlOutput:
+        """``z_offset_m``: the estimate of Z - Z* behind eq. 28, e_G / L_G."""
         gn, ax = self.gains, self._axes
         H, g = kin.normal_equations(LtL, Lte)
         H5, g5 = H[np.ix_(ax, ax)], g[ax]
@@ -189,6 +190,6 @@ class HybridLaw:
         nu = np.zeros(6)
         nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), observable_axes(H5, noise_var, gn.gate()[ax]))
         q_dot = saturate(kin.stage_rates(nu), self.max_rate)
-        q_dot[2] += self.z_rate(e_G, L_G, z_step_limit_m)
-        remaining[2] = -q_dot[2] / gn.lam_z if gn.lam_z > 0 else 0.0
+        q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)
+        remaining[2] = z_offset_m if np.isfinite(z_offset_m) else 0.0
         return ControlOutput(q_dot, remaining, std)

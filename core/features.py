@@ -130,12 +130,23 @@ class PhotometricFeature:
         img = np.asarray(image, np.float32)
         if not self.light_compensation:
             return img
-        mean = float(crop(img, self.border).mean())
-        return img * np.float32(self._desired_mean / max(mean, 1e-6))
+        roi = crop(img, self.border)
+        lit = roi < 255.0  # clipped pixels would bias the gain
+        if not lit.any():
+            return img
+        gain = float(roi[lit].mean()) / max(float(crop(self.desired, self.border)[lit].mean()), 1e-6)
+        return img / np.float32(max(gain, 1e-6))
 
     def error(self, image: NDArray) -> NDArray[np.float32]:
-        """e_I = I - I* over the feature pixels (eq. 6), grey levels."""
-        return np.ascontiguousarray(crop(self.compensated(image), self.border)).ravel() - self._desired_roi
+        """e_I = I - I* over the feature pixels (eq. 6), grey levels.
+
+        Pixels saturated in the current image (255) carry no photometric information and get
+        e = 0, so a brighter light does not bias the pose through clipped highlights.
+        """
+        e = np.ascontiguousarray(crop(self.compensated(image), self.border)).ravel() - self._desired_roi
+        if image.dtype == np.uint8:
+            e[crop(image, self.border).ravel() == 255] = 0.0
+        return e
 
     def interaction_matrix(self, image: NDArray | None = None) -> NDArray[np.float32]:
         """L_I (N x 6) for the configured mode; ``image`` is needed for current / mean."""
@@ -204,6 +215,10 @@ class DefocusModel:
         sig = np.concatenate([[0.0], np.geomspace(1e-3, 400.0, 800)])
         self._sigma_table = sig
         self._ratio_table = np.array([self.G(s) for s in sig]) / self.G0
+
+    def curvature(self) -> float:
+        """c in G(sigma) ~ G(0) - c sigma^2 near focus (per pixel, grey^2 px^-2 per px^2)."""
+        return float(self._power @ self._w2)
 
     def G(self, sigma_px: float) -> float:
         """Model G per pixel at blur ``sigma_px`` (eqs. 13, 17)."""
@@ -370,3 +385,68 @@ class FocusSide:
         if self.confirmed:
             return distance_m
         return min(max(self.probe_m, min(0.1 * distance_m, 2 * self.probe_m)), distance_m)
+
+
+class FocusPeak:
+    """Where G peaks, from the recent (stage z, G) samples near focus.
+
+    At focus L_G = m dG/dsigma vanishes (eq. 21 at sigma = 0) and one noisy G only tells |dZ|.
+    Near focus we fit the defocus model itself, G_i = a G(m |z_i - z0|) / G(0) (eqs. 13-15),
+    for the peak height a and the peak position z0 over the recent samples: it averages the
+    sensor noise and, since it seeks the peak rather than G = G*, a light change that shifts G
+    does not bias it. The fit needs samples on both sides of the peak, so while it drives z
+    the loop adds a small alternating z dither (:attr:`dither_m`), as a focus wobble does.
+    """
+
+    def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 16,
+                 sigma_max_px: float = 0.4, dither_m: float = 0.4e-6):
+        self.model, self.m = model, m_px_per_m
+        self.window, self.sigma_max_px, self.dither_m = window, sigma_max_px, dither_m
+        self._z: list[float] = []
+        self._G: list[float] = []
+        sig = np.linspace(0.0, 2.0 * sigma_max_px, 401)
+        self._sig, self._ratio = sig, np.array([model.G(s) for s in sig]) / model.G0
+
+    def clear(self) -> None:
+        self._z.clear()
+        self._G.clear()
+
+    @property
+    def full(self) -> bool:
+        return len(self._z) >= self.window
+
+    def add(self, z_m: float, G: float, sigma_px: float) -> None:
+        """Keep a sample taken close to focus (estimated sigma <= ``sigma_max_px``)."""
+        if sigma_px > self.sigma_max_px:
+            return
+        self._z.append(z_m)
+        self._G.append(G)
+        del self._z[: -self.window], self._G[: -self.window]
+
+    def estimate(self, noise_G: float) -> tuple[float, float] | None:
+        """(z0, std) in metres, or None while the samples cannot place the peak.
+
+        z0 is found on a grid (0.01 µm steps) around the samples; the peak height a is solved in
+        closed form for each z0. The std comes from the curvature of the fit residual, scaled by
+        the larger of the sensor noise and the misfit.
+        """
+        if len(self._z) < 6:
+            return None
+        z, G = np.asarray(self._z), np.asarray(self._G)
+        reach = self.sigma_max_px / self.m
+        grid = np.arange(z.min() - reach, z.max() + reach, 0.01e-6)
+        shape = np.interp(self.m * np.abs(z[None, :] - grid[:, None]), self._sig, self._ratio)
+        a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
+        sse = np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
+        i = int(np.argmin(sse))
+        if i in (0, len(grid) - 1):
+            return None
+        h = grid[1] - grid[0]
+        curv = (sse[i + 1] - 2 * sse[i] + sse[i - 1]) / h**2
+        if curv <= 0:
+            return None
+        z0 = grid[i]
+        if min(np.sum(z < z0), np.sum(z > z0)) < 2:
+            return None  # an extrapolated peak: wait for samples on both sides
+        misfit = sse[i] / max(len(z) - 2, 1)
+        return float(z0), float(np.sqrt(2.0 * max(noise_G**2, misfit) / curv))

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics
-from core.features import (FocusSide, GradientEnergyFeature,
+from core.features import (FocusPeak, FocusSide, GradientEnergyFeature,
                            InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
@@ -39,9 +39,13 @@ class StopRule:
     """Remaining-error tolerance per axis (m, rad) below which an axis counts as converged."""
     noise_sigmas: float = 3.0
     """An axis whose remaining error is within this many noise stds also counts as converged."""
-    window: int = 5
-    """Consecutive iterations every axis must be converged for."""
+    window: int = 8
+    """Iterations over which the remaining-error estimates are averaged."""
     min_iterations: int = 10
+    peak_std_m: float = 2e-6
+    """The focus-peak fit drives z once its std is below this (m)."""
+    peak_converged_std_m: float = 0.1e-6
+    """z counts as converged only when the focus-peak fit is this sure of the peak (m)."""
     divergence_ratio: float = 3.0
     divergence_window: int = 20
 
@@ -160,7 +164,8 @@ class ServoRunner:
         self.records: list[IterationRecord] = []
         self.stop_reason: str | None = None
         self.converged = False
-        self._converged_streak = 0
+        self._remaining: list[Array] = []
+        self._remaining_std: list[Array] = []
         self._best_eI = math.inf
         self._diverging_streak = 0
         self._prev_pred_dG = 0.0
@@ -169,6 +174,8 @@ class ServoRunner:
         self.stage.move_to(config.start)
         # Prior for the focus side: the focus is set near the middle of the z travel.
         self.focus_side = FocusSide(initial=1.0 if self.stage.pose()[2] >= 0 else -1.0)
+        self._z_std = 0.0
+        self._z_peak: float | None = None
         self._light_reference = config.light_level
         self.trajectory: list[Array] = []
 
@@ -187,7 +194,8 @@ class ServoRunner:
         if move_back:
             self.stage.move_to(here)
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
-        self._converged_streak = 0
+        self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m)
+        self._remaining, self._remaining_std = [], []
         self.converged = False
 
     def _build_features(self) -> None:
@@ -216,6 +224,7 @@ class ServoRunner:
         if not (math.isfinite(level) and level > 0):
             raise ValueError("light level must be a finite number > 0")
         self.microscope.light_level = float(level)
+        self.focus_peak.clear()  # G before and after a light change do not lie on one parabola
         self._best_eI = math.inf
         self._diverging_streak = 0
 
@@ -267,8 +276,19 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(float(image.mean()))
         if isinstance(self.law, HybridLaw):
-            z_limit = self.focus_side.step_limit(self.gains.lam_z * self.gains.dt_s * meas.distance_m)
-            out = self.law.compute(kin, LtL, Lte, meas.e_G, meas.L_G, z_limit, k, noise_var)
+            self.focus_peak.add(q[2], meas.G, meas.sigma_px)
+            peak = self.focus_peak.estimate(noise_G)
+            self._z_peak = None
+            if peak is not None and peak[1] < self.config.stop.peak_std_m:
+                self._z_peak = peak[0]
+                dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
+                z_offset, self._z_std = q[2] - peak[0] - dither, peak[1]
+                z_limit = self.gains.lam_z * self.gains.dt_s * max(abs(z_offset), meas.distance_m)
+            else:
+                z_offset = meas.e_G / meas.L_G if meas.L_G != 0 else 0.0
+                self._z_std = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / self.gradient.m
+                z_limit = self.focus_side.step_limit(self.gains.lam_z * self.gains.dt_s * meas.distance_m)
+            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
         t3 = time.perf_counter()
@@ -284,6 +304,8 @@ class ServoRunner:
             self._stop("numerical failure: a non-finite value in the features or the control law")
             return rec
         if self._check_stop(out, meas, noise_G, eI):
+            if self.converged and self._z_peak is not None:
+                self._settle_on_peak(q)
             return rec
         dt = self.gains.dt_s
         setpoint = q + out.q_dot * dt
@@ -300,18 +322,34 @@ class ServoRunner:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
 
+    def _settle_on_peak(self, q: Array) -> None:
+        """Last move of a converged hybrid trial: z onto the fitted focus peak, without dither."""
+        target = q.copy()
+        target[2] = self._z_peak
+        try:
+            self.stage.move_to(target)
+        except UnreachablePose:
+            pass
+
     def _pivot_in_camera(self, q: Array) -> Array:
         return (self.microscope.T_cF @ np.r_[np.asarray(self.stage.pivot, float) + q[:3], 1.0])[:3]
 
     def _check_stop(self, out, meas, noise_G: float, eI: float) -> bool:
+        """Converged when, over the last ``window`` iterations, the mean remaining-error estimate
+        of every axis is within tolerance or within noise (std / sqrt(window))."""
         rule, k = self.config.stop, self.iteration
-        tol = np.array(rule.tolerance)
         std = out.remaining_std.copy()
+        self._remaining.append(out.remaining)
+        self._remaining_std.append(std)
+        recent = np.array(self._remaining[-rule.window:])
+        noise = np.array(self._remaining_std[-rule.window:]).mean(axis=0) / math.sqrt(rule.window)
+        within = np.abs(recent.mean(axis=0)) <= np.maximum(np.array(rule.tolerance), rule.noise_sigmas * noise)
         if isinstance(self.law, HybridLaw):
-            std[2] = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / self.gradient.m
-        within = np.abs(out.remaining) <= np.maximum(tol, rule.noise_sigmas * std)
-        self._converged_streak = self._converged_streak + 1 if np.all(within) else 0
-        if self._converged_streak >= rule.window and k >= rule.min_iterations:
+            # z is done only once the focus-peak fit is full and the stage sits on its peak.
+            q_z = self.stage.pose()[2]
+            within[2] = (self._z_peak is not None and self.focus_peak.full and self._z_std <= rule.peak_converged_std_m
+                         and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)
+        if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
             self._stop("converged: remaining error within tolerance or noise on every axis", converged=True)
             return True
         self._best_eI = min(self._best_eI, eI)
@@ -328,7 +366,7 @@ class ServoRunner:
                 yield rec
 
     def summary(self) -> dict:
-        err = self.records[-1].error_um_deg if self.records else (math.nan,) * 6
+        err = self.pose_error()
         keys = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
         return {
             "converged": self.converged,

@@ -1,0 +1,687 @@
+"""Monte-Carlo convergence domain of the hybrid and the intensity-only laws, on Dask.
+
+``hvslab sweep [--methods hybrid,intensity] [--n N] [--box ...] [--scheduler ADDRESS]
+[--out FILE.parquet] [--resume]``
+
+Random start offsets are drawn uniformly in boxes of offsets from the desired pose (defaults:
+the paper's start box |x| <= 500 µm, |y| <= 1 mm, |z| <= 2 mm, |rx|, |ry| <= 0.1°, |rz| <= 2°,
+and the same box doubled, both clipped to the stage's travel). Every method runs from the
+same starts with the same sensor-noise seed (paired trials).
+
+A trial is a pure function of its :class:`TrialSpec` (the full TrialConfig and the die's spec):
+start ``j`` of box ``B`` under sweep seed ``s`` is drawn from
+``numpy.random.default_rng([s, crc32(B), j])``, which also gives the trial's noise seed, so
+the same trial gives the same record whichever worker runs it and in whatever order.
+
+Durability: the client writes each finished trial at once as one small JSON file in
+``FILE.parts/`` (``<trial id>.json``, written to a temporary file in the same directory,
+fsynced, then ``os.replace``d, so a file is either absent or complete). Each part holds the
+SHA-256 of its spec; ``--resume`` counts a trial as done only when a part (or a row of an
+earlier FILE.parquet) with the same trial id and spec hash exists, so a resumed sweep with
+other parameters re-runs exactly the trials whose definition changed. When every trial is
+done, the parts are consolidated into FILE.parquet (again via a temporary file and
+``os.replace``), and the summary and the heat map are written beside it.
+
+Dask: a LocalCluster of processes on 127.0.0.1 by default (``--workers`` of them, one thread
+each, BLAS/OpenMP/OpenCV limited to one thread), or an existing cluster with
+``--scheduler tcp://HOST:PORT`` (its workers need hvslab installed). ``--workers 0`` runs the
+trials serially in this process, without Dask. Workers receive the die's spec, not the die,
+and build and cache the die once per process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import zlib
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from core.sample import DieSpec, procedural_die
+from core.servo import DEG, POSE_UNITS, UM, ServoRunner, TrialConfig
+from core.stage import StageLimits, UnreachablePose
+
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+UNITS = ("um", "um", "um", "deg", "deg", "deg")
+START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
+ERROR_COLUMNS = tuple(f"err_{a}_{u}" for a, u in zip(AXES, UNITS))
+RECORD_COLUMNS = ("trial_id", "box", "start_index", "method", "seed", "spec_hash", *START_COLUMNS,
+                  "converged", "iterations", "stop_reason", *ERROR_COLUMNS, "elapsed_s")
+"""One record per trial; every column but ``elapsed_s`` is a deterministic function of the spec."""
+TIMING_COLUMNS = ("elapsed_s",)
+
+PAPER_BOX_UM_DEG = (500.0, 1000.0, 2000.0, 0.1, 0.1, 2.0)
+"""Half-widths of the paper's start box (Sec. IV-B/C), µm and degrees."""
+METHODS = ("hybrid", "intensity")
+DEFAULT_MAX_ITERATIONS = 300
+SUCCESS_UM, SUCCESS_DEG = 5.0, 0.05
+"""A trial succeeds when it converged and its final true error is within these on every axis."""
+ENV_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                  "NUMEXPR_NUM_THREADS": "1"}
+
+
+# -- boxes and trial specs ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box of start offsets from the desired pose, SI (m, rad), already clipped to the travel."""
+
+    name: str
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    def describe(self) -> str:
+        lo, hi = np.asarray(self.lower) / POSE_UNITS, np.asarray(self.upper) / POSE_UNITS
+        parts = []
+        for a, u, l, h in zip(AXES, ("µm", "µm", "µm", "°", "°", "°"), lo, hi):
+            parts.append(f"|{a}| <= {h:g} {u}" if math.isclose(-l, h) else f"{a} in [{l:g}, {h:g}] {u}")
+        return ", ".join(parts)
+
+
+def make_box(name: str, half_um_deg: Iterable[float], desired: Iterable[float] = (0.0,) * 6,
+             limits: StageLimits = StageLimits()) -> Box:
+    """A symmetric box of half-widths (µm, µm, µm, °, °, °), clipped so start poses stay in the travel."""
+    half = np.asarray(list(half_um_deg), float)
+    if half.shape != (6,) or not np.all(np.isfinite(half)) or np.any(half < 0):
+        raise ValueError(f"box {name!r} needs 6 finite half-widths >= 0: x,y,z µm, rx,ry,rz deg")
+    if not name or any(c in name for c in "/\\=, ") or name.startswith("."):
+        raise ValueError(f"box name {name!r} must be non-empty without '/', '\\', '=', ',' or spaces")
+    half = half * POSE_UNITS
+    d = np.asarray(list(desired), float)
+    lo = np.maximum(-half, np.asarray(limits.lower) - d)
+    hi = np.minimum(half, np.asarray(limits.upper) - d)
+    if np.any(lo > hi):
+        raise ValueError(f"box {name!r} lies outside the stage's travel from the desired pose")
+    return Box(name, tuple(float(v) for v in lo), tuple(float(v) for v in hi))
+
+
+def default_boxes(desired: Iterable[float] = (0.0,) * 6) -> list[Box]:
+    """The paper's start box and the same box doubled, clipped to the stage's travel."""
+    desired = tuple(desired)
+    return [make_box("paper", PAPER_BOX_UM_DEG, desired),
+            make_box("doubled", [2 * v for v in PAPER_BOX_UM_DEG], desired)]
+
+
+def parse_box(text: str, desired: Iterable[float] = (0.0,) * 6) -> Box:
+    """``paper``, ``doubled`` or ``NAME=X,Y,Z,RX,RY,RZ`` (half-widths, µm and degrees)."""
+    text = text.strip()
+    named = {b.name: b for b in default_boxes(desired)}
+    if text in named:
+        return named[text]
+    name, sep, values = text.partition("=")
+    if not sep:
+        raise ValueError(f"--box {text!r}: use paper, doubled or NAME=X,Y,Z,RX,RY,RZ (half-widths in µm and deg)")
+    try:
+        half = [float(v) for v in values.split(",")]
+    except ValueError:
+        raise ValueError(f"--box {text!r}: the half-widths must be numbers") from None
+    if len(half) != 6:
+        raise ValueError(f"--box {text!r}: give 6 half-widths x,y,z µm, rx,ry,rz deg")
+    return make_box(name.strip(), half, desired)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Everything that defines one sweep trial."""
+
+    trial_id: str
+    box: str
+    start_index: int
+    config: TrialConfig
+    die: DieSpec = DieSpec()
+
+    @property
+    def spec_hash(self) -> str:
+        payload = {"trial_id": self.trial_id, "box": self.box, "start_index": self.start_index,
+                   "config": asdict(self.config), "die": asdict(self.die)}
+        text = json.dumps(payload, sort_keys=True, default=repr, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def draw_start(box: Box, sweep_seed: int, index: int) -> tuple[tuple[float, ...], int]:
+    """Start offset (SI) and noise seed of start ``index`` of ``box``: a pure function of its inputs."""
+    rng = np.random.default_rng([int(sweep_seed), zlib.crc32(box.name.encode()), int(index)])
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    offset = lo + (hi - lo) * rng.random(6)
+    return tuple(float(v) for v in offset), int(rng.integers(0, 2**31 - 1))
+
+
+def make_specs(n: int, boxes: Iterable[Box] | None = None, methods: Iterable[str] = METHODS, seed: int = 0,
+               max_iterations: int = DEFAULT_MAX_ITERATIONS, desired: Iterable[float] = (0.0,) * 6,
+               noise: float = 1.0, width_px: int = 659, height_px: int = 494,
+               die: DieSpec = DieSpec(), **config_overrides) -> list[TrialSpec]:
+    """``n`` starts per box, each run with every method (same start and noise seed per method)."""
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"--n must be a whole number >= 1, not {n!r}")
+    methods = list(methods)
+    if not methods or len(set(methods)) != len(methods) or any(m not in METHODS for m in methods):
+        raise ValueError(f"methods must be distinct names among {', '.join(METHODS)}, not {','.join(methods)!r}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a whole number >= 0, not {seed!r}")
+    desired = tuple(float(v) for v in desired)
+    boxes = default_boxes(desired) if boxes is None else list(boxes)
+    if len({b.name for b in boxes}) != len(boxes):
+        raise ValueError("box names must be distinct")
+    specs = []
+    for box in boxes:
+        for j in range(int(n)):
+            offset, trial_seed = draw_start(box, seed, j)
+            for method in methods:
+                cfg = TrialConfig(desired=desired, start_offset=offset, method=method, noise=noise, seed=trial_seed,
+                                  max_iterations=max_iterations, width_px=width_px, height_px=height_px,
+                                  scenario=f"sweep-{box.name}", **config_overrides)
+                specs.append(TrialSpec(f"{box.name}-{j:05d}-{method}", box.name, j, cfg, die))
+    return specs
+
+
+# -- one trial ------------------------------------------------------------------------------
+
+_THREADS_LIMITED = False
+
+
+def _limit_threads_in_worker() -> None:
+    """On a Dask worker, keep OpenCV to one thread (each worker runs one trial per thread)."""
+    global _THREADS_LIMITED
+    if _THREADS_LIMITED:
+        return
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return
+    import cv2
+
+    cv2.setNumThreads(1)
+    _THREADS_LIMITED = True
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """Run one trial to its stop; return its record (see :data:`RECORD_COLUMNS`)."""
+    _limit_threads_in_worker()
+    t0 = time.perf_counter()
+    cfg = spec.config
+    start = np.asarray(cfg.start_offset) / POSE_UNITS
+    rec = {"trial_id": spec.trial_id, "box": spec.box, "start_index": int(spec.start_index), "method": cfg.method,
+           "seed": int(cfg.seed), "spec_hash": spec.spec_hash,
+           **{c: float(v) for c, v in zip(START_COLUMNS, start)}}
+    try:
+        runner = ServoRunner(cfg, procedural_die(spec.die))
+    except UnreachablePose as exc:
+        rec.update(converged=False, iterations=0, stop_reason=f"start unreachable: {exc}",
+                   **{c: math.nan for c in ERROR_COLUMNS})
+    else:
+        for _ in runner.run():
+            pass
+        s = runner.summary()
+        err = s["final_error"]
+        rec.update(converged=bool(s["converged"]), iterations=int(s["iterations"]), stop_reason=str(s["stop_reason"]),
+                   **{c: float(err[k]) for c, k in zip(ERROR_COLUMNS, ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg"))})
+    rec["elapsed_s"] = time.perf_counter() - t0
+    return rec
+
+
+def is_success(rec: dict, tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG) -> bool:
+    if not rec["converged"]:
+        return False
+    e = [rec[c] for c in ERROR_COLUMNS]
+    return (all(math.isfinite(v) for v in e) and max(abs(v) for v in e[:3]) <= tol_um
+            and max(abs(v) for v in e[3:]) <= tol_deg)
+
+
+# -- durable storage ------------------------------------------------------------------------
+
+
+def parts_dir(out: Path) -> Path:
+    """``sweep.parquet`` -> ``sweep.parts``."""
+    return out.with_name(out.stem + ".parts")
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def write_part(parts: Path, rec: dict) -> Path:
+    path = parts / f"{rec['trial_id']}.json"
+    _atomic_write_bytes(path, (json.dumps(rec, sort_keys=True) + "\n").encode())
+    return path
+
+
+def read_parts(parts: Path) -> dict[str, dict]:
+    """Finished trials in a parts directory, by trial id (temporary and unreadable files ignored)."""
+    done: dict[str, dict] = {}
+    if not parts.is_dir():
+        return done
+    for p in sorted(parts.glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        try:
+            rec = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue  # cannot happen with atomic writes, but never trust a file blindly
+        if isinstance(rec, dict) and all(c in rec for c in RECORD_COLUMNS):
+            done[rec["trial_id"]] = rec
+    return done
+
+
+def read_parquet_records(path: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    cols = [c for c in RECORD_COLUMNS if c in table.column_names]
+    if len(cols) != len(RECORD_COLUMNS):
+        raise ValueError(f"{path} is not an hvslab sweep (missing columns)")
+    return table.select(list(RECORD_COLUMNS)).to_pylist()
+
+
+def write_parquet(path: Path, records: list[dict], metadata: dict) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = {c: [r[c] for r in records] for c in RECORD_COLUMNS}
+    cols["success"] = [is_success(r, metadata["success_um"], metadata["success_deg"]) for r in records]
+    table = pa.table(cols).replace_schema_metadata({"hvslab_sweep": json.dumps(metadata, sort_keys=True)})
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+# -- Dask -----------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def local_cluster(workers: int) -> Iterator:
+    """A Client on a LocalCluster of ``workers`` single-threaded processes bound to 127.0.0.1."""
+    import logging
+
+    import dask
+    from distributed import Client, LocalCluster
+
+    # Dask's default MALLOC_TRIM_THRESHOLD_=65536 disables glibc's dynamic mmap threshold, so every
+    # image-sized temporary is mmapped and page-faulted anew: measured 2.3x slower trials. Unset it.
+    env = {**ENV_ONE_THREAD, "MALLOC_TRIM_THRESHOLD_": None}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": env}):
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
+                          env=ENV_ONE_THREAD, silence_logs=logging.ERROR) as cluster:
+            with Client(cluster) as client:
+                yield client
+
+
+@contextlib.contextmanager
+def remote_client(address: str) -> Iterator:
+    from distributed import Client
+
+    try:
+        client = Client(address, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ValueError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+# -- the sweep ------------------------------------------------------------------------------
+
+
+@dataclass
+class SweepResult:
+    records: list[dict]
+    """One per spec, in spec order."""
+    ran: int
+    skipped: int
+    elapsed_s: float
+    out: Path
+
+
+def sweep_metadata(specs: list[TrialSpec], tol_um: float, tol_deg: float) -> dict:
+    return {"trials": len(specs), "success_um": tol_um, "success_deg": tol_deg,
+            "boxes": sorted({s.box for s in specs}), "methods": sorted({s.config.method for s in specs})}
+
+
+def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, workers: int | None = None,
+              scheduler: str | None = None, client=None, progress: bool = True,
+              on_result: Callable[[dict], None] | None = None, tol_um: float = SUCCESS_UM,
+              tol_deg: float = SUCCESS_DEG) -> SweepResult:
+    """Run ``specs`` (skipping the done ones with ``resume``), each result saved at once; then consolidate.
+
+    Execution: ``client`` if given, else ``scheduler`` (address of an existing Dask cluster), else a
+    LocalCluster of ``workers`` processes (default: the CPU count); ``workers=0`` runs serially here.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.suffix.lower() != ".parquet":
+        raise ValueError(f"--out must end in .parquet, not {out.name!r}")
+    if out.exists() and out.is_dir():
+        raise ValueError(f"--out {out} is a directory")
+    if not specs:
+        raise ValueError("no trials to run")
+    ids = [s.trial_id for s in specs]
+    if len(set(ids)) != len(ids):
+        raise ValueError("trial ids must be unique")
+    if workers is not None and workers < 0:
+        raise ValueError("--workers must be >= 0")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = parts_dir(out)
+    parts.mkdir(exist_ok=True)
+    for tmp in parts.glob(".tmp-*"):  # left by a writer killed mid-write: never a finished trial
+        tmp.unlink(missing_ok=True)
+    hashes = {s.trial_id: s.spec_hash for s in specs}
+    done: dict[str, dict] = {}
+    if resume:
+        if out.exists():
+            for r in read_parquet_records(out):
+                if hashes.get(r["trial_id"]) == r["spec_hash"]:
+                    done[r["trial_id"]] = r
+        for tid, r in read_parts(parts).items():
+            if hashes.get(tid) == r["spec_hash"]:
+                done[tid] = r
+    else:
+        for p in parts.glob("*.json"):
+            p.unlink()
+    todo = [s for s in specs if s.trial_id not in done]
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="sweep", unit="trial",
+               disable=not progress, file=sys.stderr, smoothing=0.05)
+
+    def finish(rec: dict) -> None:
+        write_part(parts, rec)
+        done[rec["trial_id"]] = rec
+        ok = sum(r["converged"] for r in done.values())
+        bar.set_postfix_str(f"converged {ok}/{len(done)}", refresh=False)
+        bar.update()
+        if on_result is not None:
+            on_result(rec)
+
+    try:
+        if todo:
+            if client is not None:
+                _run_on(client, todo, finish)
+            elif scheduler:
+                with remote_client(scheduler) as c:
+                    _run_on(c, todo, finish)
+            elif workers == 0:
+                for s in todo:
+                    finish(run_trial(s))
+            else:
+                n = min(workers or os.cpu_count() or 1, len(todo))
+                with local_cluster(n) as c:
+                    _run_on(c, todo, finish)
+    finally:
+        bar.close()
+    records = [done[s.trial_id] for s in specs]
+    write_parquet(out, records, sweep_metadata(specs, tol_um, tol_deg))
+    return SweepResult(records, len(todo), len(specs) - len(todo), time.perf_counter() - t0, out)
+
+
+def _run_on(client, todo: list[TrialSpec], finish: Callable[[dict], None]) -> None:
+    from distributed import as_completed
+
+    keys = [f"hvslab-trial-{s.trial_id}-{s.spec_hash[:16]}" for s in todo]
+    futures = client.map(run_trial, todo, key=keys)
+    by_future = dict(zip(futures, todo))
+    try:
+        for fut in as_completed(futures):
+            try:
+                rec = fut.result()
+            except Exception as exc:
+                raise RuntimeError(f"trial {by_future[fut].trial_id} failed on a worker: {exc}") from exc
+            finish(rec)
+            fut.release()
+    finally:
+        client.cancel([f for f in futures if not f.done()])
+
+
+# -- statistics and figures -----------------------------------------------------------------
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG) -> dict:
+    """Per box and method: success rate (95% Wilson interval), iterations, final-error distribution."""
+    out: dict = {"success_definition": f"converged and |error| <= {tol_um:g} µm and <= {tol_deg:g}° on every axis",
+                 "groups": [], "paired": []}
+    boxes = list(dict.fromkeys(r["box"] for r in records))
+    methods = list(dict.fromkeys(r["method"] for r in records))
+    for box in boxes:
+        for m in methods:
+            rs = [r for r in records if r["box"] == box and r["method"] == m]
+            if not rs:
+                continue
+            ok = [r for r in rs if is_success(r, tol_um, tol_deg)]
+            its = np.array([r["iterations"] for r in ok], float)
+            err = np.abs(np.array([[r[c] for c in ERROR_COLUMNS] for r in ok], float)).reshape(-1, 6)
+            lo, hi = wilson_interval(len(ok), len(rs))
+            g = {"box": box, "method": m, "n": len(rs), "converged": sum(bool(r["converged"]) for r in rs),
+                 "success": len(ok), "success_rate": len(ok) / len(rs), "ci95": [lo, hi],
+                 "iterations_median": float(np.median(its)) if len(its) else math.nan,
+                 "iterations_p90": float(np.percentile(its, 90)) if len(its) else math.nan,
+                 "abs_error_median": {c: float(np.median(err[:, i])) if len(err) else math.nan
+                                      for i, c in enumerate(ERROR_COLUMNS)},
+                 "abs_error_p95": {c: float(np.percentile(err[:, i], 95)) if len(err) else math.nan
+                                   for i, c in enumerate(ERROR_COLUMNS)}}
+            reasons: dict[str, int] = {}
+            for r in rs:
+                if not is_success(r, tol_um, tol_deg):
+                    why = (":".join(r["stop_reason"].split(":")[:2]) if not r["converged"]
+                           else "converged outside the tolerance")
+                    reasons[why] = reasons.get(why, 0) + 1
+            g["failures"] = dict(sorted(reasons.items(), key=lambda kv: -kv[1]))
+            out["groups"].append(g)
+        if "hybrid" in methods and "intensity" in methods:
+            by = {(r["start_index"], r["method"]): is_success(r, tol_um, tol_deg) for r in records if r["box"] == box}
+            starts = sorted({j for j, _ in by})
+            pairs = [(by[(j, "hybrid")], by[(j, "intensity")]) for j in starts
+                     if (j, "hybrid") in by and (j, "intensity") in by]
+            out["paired"].append({"box": box, "starts": len(pairs), "both": sum(h and i for h, i in pairs),
+                                  "hybrid_only": sum(h and not i for h, i in pairs),
+                                  "intensity_only": sum(i and not h for h, i in pairs),
+                                  "neither": sum(not h and not i for h, i in pairs)})
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"success = {summary['success_definition']}",
+             f"{'box':<10} {'method':<10} {'n':>5} {'success':>8} {'95% CI':>15} {'conv.':>6} "
+             f"{'iter med/p90':>13}  median |error| x y z (µm), rx ry rz (°) of successes"]
+    for g in summary["groups"]:
+        e = g["abs_error_median"]
+        errs = " ".join(f"{e[c]:.3f}" for c in ERROR_COLUMNS[:3]) + "  " + " ".join(f"{e[c]:.4f}" for c in ERROR_COLUMNS[3:])
+        lines.append(f"{g['box']:<10} {g['method']:<10} {g['n']:>5} {100 * g['success_rate']:>7.1f}% "
+                     f"[{100 * g['ci95'][0]:5.1f}, {100 * g['ci95'][1]:5.1f}] {g['converged']:>6} "
+                     f"{g['iterations_median']:>6.0f}/{g['iterations_p90']:<6.0f}  {errs}")
+        if g["failures"]:
+            lines.append(" " * 22 + "failures: " + "; ".join(f"{k} ({v})" for k, v in g["failures"].items()))
+    for p in summary["paired"]:
+        lines.append(f"paired starts in {p['box']}: both {p['both']}, hybrid only {p['hybrid_only']}, "
+                     f"intensity only {p['intensity_only']}, neither {p['neither']} (of {p['starts']})")
+    return "\n".join(lines)
+
+
+def heatmap(path: Path, records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG,
+            z_bins: int = 12, xy_bins: int = 8) -> None:
+    """Success rate against (z offset, xy offset), one panel per method, every box's trials pooled."""
+    from matplotlib.figure import Figure
+
+    methods = list(dict.fromkeys(r["method"] for r in records))
+    z = np.array([r["start_z_um"] for r in records]) / 1e3
+    xy = np.hypot([r["start_x_um"] for r in records], [r["start_y_um"] for r in records])
+    zlim = max(float(np.abs(z).max()), 1e-6)
+    z_edges = np.linspace(-zlim, zlim, z_bins + 1)
+    xy_edges = np.linspace(0.0, max(float(xy.max()), 1e-6), xy_bins + 1)
+    fig = Figure(figsize=(5.6 * len(methods) + 1.0, 4.6), dpi=110, layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(methods), sharey=True))
+    mesh = None
+    for ax, m in zip(axes, methods):
+        sel = np.array([r["method"] == m for r in records])
+        ok = np.array([is_success(r, tol_um, tol_deg) for r in records])
+        n, _, _ = np.histogram2d(z[sel], xy[sel], [z_edges, xy_edges])
+        k, _, _ = np.histogram2d(z[sel & ok], xy[sel & ok], [z_edges, xy_edges])
+        rate = np.where(n > 0, k / np.maximum(n, 1), np.nan)
+        mesh = ax.pcolormesh(z_edges, xy_edges, np.ma.masked_invalid(rate.T), cmap="RdYlGn", vmin=0, vmax=1)
+        if z_bins * xy_bins <= 200:
+            for i in range(z_bins):
+                for j in range(xy_bins):
+                    if n[i, j]:
+                        ax.text(0.5 * (z_edges[i] + z_edges[i + 1]), 0.5 * (xy_edges[j] + xy_edges[j + 1]),
+                                f"{int(k[i, j])}/{int(n[i, j])}", ha="center", va="center", fontsize=6)
+        pz, pxy = PAPER_BOX_UM_DEG[2] / 1e3, math.hypot(*PAPER_BOX_UM_DEG[:2])
+        ax.plot([-pz, -pz, pz, pz], [0, pxy, pxy, 0], "k--", lw=1, label="extent of the paper's start box")
+        total = int(sel.sum())
+        ax.set_title(f"{m}: {int((sel & ok).sum())}/{total} succeeded", fontsize=10)
+        ax.set_xlabel("z offset from the desired pose (mm)")
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0].set_ylabel("xy offset √(x²+y²) (µm)")
+    if mesh is not None:
+        fig.colorbar(mesh, ax=axes.tolist(), label="success rate")
+    fig.suptitle(f"Convergence domain: success against start offset ({len(records)} trials; "
+                 f"success = converged within {tol_um:g} µm, {tol_deg:g}°)", fontsize=10)
+    fig.savefig(path)
+
+
+def companion_paths(out: Path) -> tuple[Path, Path]:
+    """(heat map PNG, summary JSON) next to the parquet file."""
+    return out.with_name(out.stem + "_heatmap.png"), out.with_name(out.stem + "_summary.json")
+
+
+# -- command line ---------------------------------------------------------------------------
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    ms = tuple(m.strip() for m in text.split(",") if m.strip())
+    if not ms or any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
+        raise argparse.ArgumentTypeError(f"{text!r}: give distinct methods among {','.join(METHODS)}")
+    return ms
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{text!r} must be >= {lo}")
+        return v
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return v
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
+    specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
+    print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
+    for b in boxes:
+        print(f"  {b.name}: {b.describe()}", file=sys.stderr)
+    res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
+    summary = summarize(res.records, args.success_um, args.success_deg)
+    summary.update(trials=len(specs), ran=res.ran, resumed=res.skipped, seed=args.seed,
+                   max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
+    png, js = companion_paths(res.out)
+    heatmap(png, res.records, args.success_um, args.success_deg)
+    _atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
+    print(format_summary(summary))
+    print(f"ran {res.ran} trials ({res.skipped} already done) in {res.elapsed_s:.0f} s; "
+          f"wrote {res.out}, {png.name}, {js.name}")
+    return 0
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``sweep`` to an argparse subparsers object; sets ``func``."""
+    p = subparsers.add_parser(
+        "sweep", help="Monte-Carlo convergence domain of the servo laws, on Dask",
+        description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
+                    "runs from the same starts. Writes FILE.parquet (one row per trial), FILE_heatmap.png, "
+                    "FILE_summary.json; finished trials are kept in FILE.parts/ as they complete.")
+    p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
+    p.add_argument("--n", type=_int_at_least(1), default=100, help="random starts per box (default 100)")
+    p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
+                   help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
+                        "(default: paper and doubled, clipped to the stage's travel)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
+                                                          "(default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=_int_at_least(0), default=None,
+                   help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
+    p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
+    p.add_argument("--resume", action="store_true", help="skip the trials already done in FILE.parts/ or FILE")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="sweep seed: the starts and noise seeds")
+    p.add_argument("--max-iter", type=_int_at_least(1), default=DEFAULT_MAX_ITERATIONS,
+                   help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
+    p.add_argument("--success-um", type=_positive_float, default=SUCCESS_UM,
+                   help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
+    p.add_argument("--success-deg", type=_positive_float, default=SUCCESS_DEG,
+                   help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m core.sweep")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.func(args)
+    except ValueError as exc:
+        print(f"hvslab: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hvslab: interrupted; finished trials are kept, rerun with --resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
