@@ -131,11 +131,14 @@ class PhotometricFeature:
         if not self.light_compensation:
             return img
         roi = crop(img, self.border)
-        lit = roi < 255.0  # clipped pixels would bias the gain
-        if not lit.any():
-            return img
-        gain = float(roi[lit].mean()) / max(float(crop(self.desired, self.border)[lit].mean()), 1e-6)
-        return img / np.float32(max(gain, 1e-6))
+        if float(roi.max()) < 255.0:
+            gain = cv2.mean(roi)[0] / max(self._desired_mean, 1e-6)
+        else:  # clipped pixels would bias the gain
+            lit = (roi < 255.0).astype(np.uint8)
+            if not lit.any():
+                return img
+            gain = cv2.mean(roi, lit)[0] / max(cv2.mean(crop(self.desired, self.border), lit)[0], 1e-6)
+        return img * np.float32(1.0 / max(gain, 1e-6))
 
     def error(self, image: NDArray) -> NDArray[np.float32]:
         """e_I = I - I* over the feature pixels (eq. 6), grey levels.

@@ -189,11 +189,15 @@ class SimulatedMicroscope:
         lo, hi = float(s_corners.min()), float(s_corners.max())
         if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
             return gaussian_blur(sharp, 0.5 * (lo + hi))
-        levels = self._sigma_levels(lo, hi)
         var_map = cv2.resize(
             self.defocus_sigma(T_cD, self._grid).reshape(13, 17).astype(np.float32) ** 2,
             (self.width, self.height), interpolation=cv2.INTER_LINEAR,
         )
+        if hi < 0.7:
+            # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
+            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
+            return cv2.scaleAdd(cv2.multiply(var_map, lap), 0.5, sharp)
+        levels = self._sigma_levels(lo, hi)
         stack = [gaussian_blur(sharp, s) for s in levels]
         out = stack[0].copy()
         for k in range(1, len(levels)):
@@ -214,18 +218,17 @@ class SimulatedMicroscope:
         """Light, shot + read noise and 8-bit quantisation of a reflectance image."""
         sensor = self.config.sensor
         electrons = albedo * np.float32(self.light_level * sensor.exposure_fill * sensor.full_well_e)
-        electrons += np.float32(self.ambient * sensor.full_well_e)
+        if self.ambient:
+            electrons += np.float32(self.ambient * sensor.full_well_e)
         if self.noise_scale > 0:
             n = electrons.size
             start = int(self._rng.integers(0, NOISE_BANK_SIZE - n))
             sign = np.float32(1.0 if self._rng.random() < 0.5 else -1.0)
-            std = cv2.sqrt(np.maximum(electrons, 0.0) + np.float32(sensor.read_noise_e**2))
-            std *= np.float32(self.noise_scale) * sign
-            electrons += std * self._bank[start : start + n].reshape(electrons.shape)
-        grey = electrons * np.float32(sensor.grey_per_e)
-        np.clip(grey, 0.0, 255.0, out=grey)
-        grey += np.float32(0.5)
-        return grey.astype(np.uint8)
+            std = cv2.sqrt(cv2.add(electrons, float(sensor.read_noise_e**2)))
+            scale = float(self.noise_scale * sign)
+            electrons = cv2.scaleAdd(cv2.multiply(std, self._bank[start : start + n].reshape(electrons.shape)), scale, electrons)
+        # Scale to grey levels, round and saturate to 8 bits in one pass.
+        return cv2.multiply(electrons, float(sensor.grey_per_e), dtype=cv2.CV_8U)
 
     def render(self, q: NDArray[np.float64]) -> NDArray[np.uint8]:
         """One call: stage pose (m, rad) in, 659x494 uint8 image out."""
