@@ -149,6 +149,8 @@ def write_records(path: Path, runner) -> None:
 def cmd_trial(args) -> int:
     from core.servo import ServoRunner
 
+    if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
+        raise UsageError(f"--out must end in .csv or .parquet, not {args.out.name!r}")
     runner = ServoRunner(trial_config(args))
     for rec in runner.run():
         if not args.json:

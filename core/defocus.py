@@ -24,6 +24,7 @@ def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.flo
     f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
     h, w = image.shape
     small = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
-    s_small = np.sqrt(max(sigma_px**2 - (f * f - 1) / 12.0, 0.25)) / f
+    # Area downsampling adds (f^2 - 1)/12 and bilinear upsampling (2 f^2 + 1)/12 px^2 of variance.
+    s_small = np.sqrt((sigma_px / f) ** 2 - 0.25)
     small = cv2.GaussianBlur(small, (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)

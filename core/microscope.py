@@ -185,12 +185,13 @@ class SimulatedMicroscope:
     def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
         """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation."""
         sharp = self.sharp_albedo(T_cD)
-        s_corners = self.defocus_sigma(T_cD, self._corners)
-        lo, hi = float(s_corners.min()), float(s_corners.max())
+        # The grid, not just the corners: the focal plane may cross the view of a tilted die.
+        s_grid = self.defocus_sigma(T_cD, self._grid)
+        lo, hi = float(s_grid.min()), float(s_grid.max())
         if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
             return gaussian_blur(sharp, 0.5 * (lo + hi))
         var_map = cv2.resize(
-            self.defocus_sigma(T_cD, self._grid).reshape(13, 17).astype(np.float32) ** 2,
+            s_grid.reshape(13, 17).astype(np.float32) ** 2,
             (self.width, self.height), interpolation=cv2.INTER_LINEAR,
         )
         if hi < 0.7:

@@ -16,7 +16,9 @@ into DIR:
   Sec. IV-C, where the paper reports that intensity-only fails and the hybrid converges);
 * ``report.md``: the paper's numbers next to ours, the claims checked, the parameters and the
   command; ``results.json``: every number of the report, machine-readable;
-  ``runs/*.csv``: the per-iteration records of every trial, ``fig3_gradient_vs_z.csv``.
+  ``runs/<trial>.csv``: the per-iteration records of every trial (pose error at each grabbed
+  image), ``runs/<trial>_summary.json``: the servo runner's summary (final error = the true pose
+  error where the trial stopped), ``fig3_gradient_vs_z.csv``.
 
 Everything plotted or reported comes from this run. The outputs hold no wall-clock times, so
 the same seed gives byte-identical numbers.
@@ -371,6 +373,11 @@ def fig_heavy_blur(path: Path, ti: TrialResult, th: TrialResult) -> None:
 # -- report ---------------------------------------------------------------------------------
 
 
+def _cell(text: str) -> str:
+    """Text safe inside a markdown table cell."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def _fmt(v: float, digits: int) -> str:
     return "n/a" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
@@ -398,8 +405,8 @@ def write_report(path: Path, results: dict) -> None:
     L = ["# Reproduction of Cui et al. (ICRA 2015), Section IV, on the hvslab simulator", "",
          f"Command: `{results['command']}`", "",
          "Every number in the column *ours* was measured in this run; the per-iteration data are in "
-         "`runs/*.csv` and `fig3_gradient_vs_z.csv`, all numbers in `results.json`. Errors are the "
-         "simulator's true pose errors of the die in the camera frame at the last iteration "
+         "`runs/*.csv` and `fig3_gradient_vs_z.csv`, all numbers in `results.json`. Final errors are the "
+         "simulator's true pose errors of the die in the camera frame where the trial stopped "
          "(absolute values; the signed values are in `results.json`).", "",
          "## Paper vs this run", "",
          "| Figure | Quantity | Paper | Ours |", "|---|---|---|---|",
@@ -420,7 +427,7 @@ def write_report(path: Path, results: dict) -> None:
     L += [f"| Figs. 6-7 (IV-C) | iterations, hybrid vs intensity-only | intensity-only needs more | "
           f"{ch['iterations']} ({yes(ch)}) vs {ci['iterations']} ({yes(ci)}) |",
           f"| IV-C (end) | heavy-blur start (z 2.8 mm, rz 2°): intensity-only | fails to converge | "
-          f"{yes(hi)}: {hi['stop_reason']} |",
+          f"{yes(hi)}: {_cell(hi['stop_reason'])} |",
           f"| IV-C (end) | heavy-blur start: hybrid | converges | {yes(hh)}, {hh['iterations']} iterations |",
           f"| Fig. 8 (IV-D) | light change | at iteration {PAPER_LIGHT_ITERATION} | light "
           + ", ".join(f"{lv} from iteration {it}" for lv, it in lt["first_iteration_at_each_light"].items()) + " |",
@@ -431,11 +438,11 @@ def write_report(path: Path, results: dict) -> None:
                  f"unaffected | {_fmt(abs(lt['final_error'][k]), digits)} / {_fmt(abs(ch['final_error'][k]), digits)} |")
     L += ["", "## The paper's claims, checked on this run", "", "| Where | Claim | Holds | Evidence |", "|---|---|---|---|"]
     for c in results["claims"]:
-        L.append(f"| {c['where']} | {c['claim']} | {'yes' if c['holds'] else '**no**'} | {c['evidence']} |")
+        L.append(f"| {c['where']} | {c['claim']} | {'yes' if c['holds'] else '**no**'} | {_cell(c['evidence'])} |")
     L += ["", "## Trials", "", "| Trial | Reproduces | Start offset (µm, µm, µm, °, °, °) | Stop |", "|---|---|---|---|"]
     for key, t in tr.items():
         L.append(f"| {key} | {t['what']} | {', '.join(f'{v:g}' for v in t['start_offset_um_deg'])} | "
-                 f"{t['stop_reason']} ({t['iterations']} iterations) |")
+                 f"{_cell(t['stop_reason'])} ({t['iterations']} iterations) |")
     p = results["parameters"]
     L += ["", "## Parameters", "",
           f"- seed {results['seed']}, quick mode: {'yes' if results['quick'] else 'no'}, "
@@ -515,6 +522,7 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
         w.writerows([repr(float(z / UM)), repr(float(v))] for z, v in zip(z_m, G))
     for k, t in trials.items():
         _write_records_csv(out / "runs" / f"{k}.csv", t)
+        (out / "runs" / f"{k}_summary.json").write_text(json.dumps(t.summary, indent=1) + "\n", encoding="utf-8")
     fig3(out / "fig3_gradient_vs_z.png", z_m, G, analysis)
     fig4(out / "fig4_hybrid_6dof.png", trials["paper-6dof"])
     fig5(out / "fig5_error_images.png", trials["paper-6dof"])

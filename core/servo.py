@@ -152,7 +152,7 @@ class ServoRunner:
         for pose, what in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
             ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
             if not ok:
-                raise UnreachablePose(f"{what} pose is outside the stage's reach: {why}")
+                raise UnreachablePose(pose, f"{what} pose is outside the stage's reach: {why}")
         self.config = config
         m = self.microscope
         m.noise_scale = config.noise
@@ -184,7 +184,7 @@ class ServoRunner:
         pose = np.asarray(pose, float)
         ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
         if not ok:
-            raise UnreachablePose(f"desired pose is outside the stage's reach: {why}")
+            raise UnreachablePose(pose, f"desired pose is outside the stage's reach: {why}")
         here = self.stage.pose()
         self.stage.move_to(pose)
         self.desired_pose = self.stage.pose()

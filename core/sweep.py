@@ -56,9 +56,10 @@ UNITS = ("um", "um", "um", "deg", "deg", "deg")
 START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
 ERROR_COLUMNS = tuple(f"err_{a}_{u}" for a, u in zip(AXES, UNITS))
 RECORD_COLUMNS = ("trial_id", "box", "start_index", "method", "seed", "spec_hash", *START_COLUMNS,
-                  "converged", "iterations", "stop_reason", *ERROR_COLUMNS, "elapsed_s")
-"""One record per trial; every column but ``elapsed_s`` is a deterministic function of the spec."""
-TIMING_COLUMNS = ("elapsed_s",)
+                  "converged", "iterations", "stop_reason", *ERROR_COLUMNS, "elapsed_s", "cpu_s")
+"""One record per trial; every column but the timings is a deterministic function of the spec."""
+TIMING_COLUMNS = ("elapsed_s", "cpu_s")
+"""Wall-clock and CPU seconds of the trial on its worker: they differ between runs."""
 
 PAPER_BOX_UM_DEG = (500.0, 1000.0, 2000.0, 0.1, 0.1, 2.0)
 """Half-widths of the paper's start box (Sec. IV-B/C), µm and degrees."""
@@ -210,7 +211,7 @@ def _limit_threads_in_worker() -> None:
 def run_trial(spec: TrialSpec) -> dict:
     """Run one trial to its stop; return its record (see :data:`RECORD_COLUMNS`)."""
     _limit_threads_in_worker()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cfg = spec.config
     start = np.asarray(cfg.start_offset) / POSE_UNITS
     rec = {"trial_id": spec.trial_id, "box": spec.box, "start_index": int(spec.start_index), "method": cfg.method,
@@ -229,6 +230,7 @@ def run_trial(spec: TrialSpec) -> dict:
         rec.update(converged=bool(s["converged"]), iterations=int(s["iterations"]), stop_reason=str(s["stop_reason"]),
                    **{c: float(err[k]) for c, k in zip(ERROR_COLUMNS, ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg"))})
     rec["elapsed_s"] = time.perf_counter() - t0
+    rec["cpu_s"] = time.process_time() - c0
     return rec
 
 
@@ -286,8 +288,8 @@ def read_parts(parts: Path) -> dict[str, dict]:
             rec = json.loads(p.read_text())
         except (OSError, ValueError):
             continue  # cannot happen with atomic writes, but never trust a file blindly
-        if isinstance(rec, dict) and all(c in rec for c in RECORD_COLUMNS):
-            done[rec["trial_id"]] = rec
+        if isinstance(rec, dict) and all(c in rec for c in RECORD_COLUMNS if c not in TIMING_COLUMNS):
+            done[rec["trial_id"]] = {c: rec.get(c, math.nan) for c in RECORD_COLUMNS}
     return done
 
 
@@ -295,10 +297,11 @@ def read_parquet_records(path: Path) -> list[dict]:
     import pyarrow.parquet as pq
 
     table = pq.read_table(path)
-    cols = [c for c in RECORD_COLUMNS if c in table.column_names]
-    if len(cols) != len(RECORD_COLUMNS):
-        raise ValueError(f"{path} is not an hvslab sweep (missing columns)")
-    return table.select(list(RECORD_COLUMNS)).to_pylist()
+    missing = [c for c in RECORD_COLUMNS if c not in table.column_names and c not in TIMING_COLUMNS]
+    if missing:
+        raise ValueError(f"{path} is not an hvslab sweep (no column {missing[0]!r})")
+    rows = table.to_pylist()
+    return [{c: r.get(c, math.nan) for c in RECORD_COLUMNS} for r in rows]
 
 
 def write_parquet(path: Path, records: list[dict], metadata: dict) -> None:
@@ -336,17 +339,19 @@ def local_cluster(workers: int) -> Iterator:
     with dask.config.set({"distributed.nanny.pre-spawn-environ": env}):
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                           scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
+                          # no dashboard; the scheduler's always-on HTTP endpoint on loopback, any free port
+                          scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                           env=ENV_ONE_THREAD, silence_logs=logging.ERROR) as cluster:
             with Client(cluster) as client:
                 yield client
 
 
 @contextlib.contextmanager
-def remote_client(address: str) -> Iterator:
+def remote_client(address: str, timeout_s: float = 20.0) -> Iterator:
     from distributed import Client
 
     try:
-        client = Client(address, timeout="20s")
+        client = Client(address, timeout=f"{timeout_s}s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise ValueError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     try:
@@ -376,7 +381,7 @@ def sweep_metadata(specs: list[TrialSpec], tol_um: float, tol_deg: float) -> dic
 def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, workers: int | None = None,
               scheduler: str | None = None, client=None, progress: bool = True,
               on_result: Callable[[dict], None] | None = None, tol_um: float = SUCCESS_UM,
-              tol_deg: float = SUCCESS_DEG) -> SweepResult:
+              tol_deg: float = SUCCESS_DEG, connect_timeout_s: float = 20.0) -> SweepResult:
     """Run ``specs`` (skipping the done ones with ``resume``), each result saved at once; then consolidate.
 
     Execution: ``client`` if given, else ``scheduler`` (address of an existing Dask cluster), else a
@@ -433,7 +438,7 @@ def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, 
             if client is not None:
                 _run_on(client, todo, finish)
             elif scheduler:
-                with remote_client(scheduler) as c:
+                with remote_client(scheduler, connect_timeout_s) as c:
                     _run_on(c, todo, finish)
             elif workers == 0:
                 for s in todo:
@@ -625,8 +630,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
     for b in boxes:
         print(f"  {b.name}: {b.describe()}", file=sys.stderr)
-    res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
-                    progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
+    try:
+        res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
+    except KeyboardInterrupt:
+        print(f"finished trials are kept in {parts_dir(Path(args.out))}; rerun with --resume to go on",
+              file=sys.stderr)
+        raise
     summary = summarize(res.records, args.success_um, args.success_deg)
     summary.update(trials=len(specs), ran=res.ran, resumed=res.skipped, seed=args.seed,
                    max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
@@ -679,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hvslab: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("hvslab: interrupted; finished trials are kept, rerun with --resume", file=sys.stderr)
+        print("hvslab: interrupted", file=sys.stderr)
         return 130
 
 

@@ -1,0 +1,159 @@
+"""Tests for the hvslab command line (core.cli): bad input -> one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.cli import main
+from core.servo import IterationRecord
+
+
+def _run(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse must never exit on its own
+            rc = ("SystemExit", exc.code)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def _assert_usage_error(argv):
+    rc, out, err = _run(argv)
+    assert rc == 2, (argv, rc, err)
+    lines = err.splitlines()
+    assert len(lines) == 1 and err.endswith("\n"), (argv, err)
+    assert lines[0].startswith("hvslab: error:"), (argv, err)
+    return lines[0], out
+
+
+@pytest.mark.parametrize("argv", [
+    [],
+    ["nonsense"],
+    ["trial", "--start=1,2,3"],
+    ["trial", "--start=1,2,3,4,5,6,7"],
+    ["trial", "--start=a,b,c,d,e,f"],
+    ["trial", "--start=1;2;3;4;5;6"],
+    ["trial", "--start="],
+    ["trial", "--start=nan,0,0,0,0,0"],
+    ["trial", "--start=0,0,inf,0,0,0"],
+    ["trial", "--desired=0,0,0,0,0"],
+    ["trial", "--lambda=-1"],
+    ["trial", "--lambda=nan"],
+    ["trial", "--lambda-z=-0.5"],
+    ["trial", "--mu=inf"],
+    ["trial", "--noise=-1"],
+    ["trial", "--max-iter=0"],
+    ["trial", "--max-iter=2.5"],
+    ["trial", "--seed=x"],
+    ["trial", "--method=newton"],
+    ["trial", "--interaction=median"],
+    ["trial", "--scenario=no-such-scenario"],
+    ["trial", "--light-step=garbage"],
+    ["trial", "--light-step=8"],
+    ["trial", "--light-step=8:x"],
+    ["trial", "--light-step=8:1.5:2"],
+    ["trial", "--light-step=-1:1.5"],
+    ["trial", "--light-step=8:0"],
+    ["trial", "--light-step=8:nan"],
+    ["trial", "--light-step=1.5:8"],
+    ["trial", "--bogus-flag"],
+    ["sweep-z", "--noise=abc"],
+    ["bench", "--max-iter=-3"],
+], ids=lambda a: " ".join(a) or "<no args>")
+def test_bad_arguments(argv):
+    _assert_usage_error(argv)
+
+
+def test_start_outside_the_stage_travel():
+    line, _ = _assert_usage_error(["trial", "--start=0,0,5000,0,0,0", "--json"])
+    assert "z" in line  # names the offending axis
+
+
+def test_desired_outside_the_stage_travel():
+    _assert_usage_error(["trial", "--desired=0,0,0,0,0,25", "--json"])
+
+
+def test_bad_out_extension(tmp_path):
+    line, _ = _assert_usage_error(["trial", "--max-iter=1", "--json", f"--out={tmp_path / 'records.txt'}"])
+    assert ".csv" in line and ".parquet" in line
+    assert not (tmp_path / "records.txt").exists()
+
+
+_token = st.one_of(
+    st.floats(allow_nan=False, allow_infinity=False, width=32).map(repr),
+    st.sampled_from(["nan", "inf", "-inf", "1e400", "", "x", "1..2", "--", "0x10", " "]),
+)
+
+
+def _malformed(tokens):
+    values = []
+    for t in tokens:
+        try:
+            values.append(float(t))
+        except ValueError:
+            return True
+    return len(values) != 6 or not all(math.isfinite(v) for v in values)
+
+
+@settings(derandomize=True, deadline=None, max_examples=60)
+@given(tokens=st.lists(_token, min_size=0, max_size=9), flag=st.sampled_from(["--start", "--desired"]))
+def test_malformed_vectors(tokens, flag):
+    if not _malformed(tokens):
+        tokens = tokens + ["0"]  # 7 numbers
+    _assert_usage_error(["trial", f"{flag}={','.join(tokens)}"])
+
+
+@settings(derandomize=True, deadline=None, max_examples=30)
+@given(text=st.text(alphabet="0123456789:.-en x", max_size=8))
+def test_malformed_light_steps(text):
+    try:
+        it, level = text.split(":")
+        ok = int(it) >= 0 and math.isfinite(float(level)) and float(level) > 0
+    except ValueError:
+        ok = False
+    if ok:
+        text = text + ":"  # one colon too many
+    _assert_usage_error(["trial", f"--light-step={text}"])
+
+
+def test_trial_json_and_csv(tmp_path):
+    out_path = tmp_path / "records.csv"
+    rc, out, err = _run(["trial", "--json", "--max-iter", "3", "--out", str(out_path)])
+    assert rc == 0, err
+    assert err == ""
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert {"converged", "iterations", "stop_reason", "method", "scenario", "final_error"} <= summary.keys()
+    assert summary["iterations"] == 3 and summary["converged"] is False
+    assert summary["method"] == "hybrid" and summary["scenario"] == "paper-6dof"
+    assert "max iterations" in summary["stop_reason"]
+    assert set(summary["final_error"]) == {"x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg"}
+    assert all(math.isfinite(v) for v in summary["final_error"].values())
+    # three iterations from 2 mm defocus have not converged: the reported error is still large
+    assert abs(summary["final_error"]["z_um"]) > 100
+    with open(out_path, newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == IterationRecord.FIELDS
+    assert len(rows) == 4 and [int(float(r[0])) for r in rows[1:]] == [0, 1, 2]
+
+
+def test_sweep_z_json():
+    rc, out, err = _run(["sweep-z", "--json"])
+    assert rc == 0, err
+    data = json.loads(out.strip().splitlines()[-1])
+    assert set(data) == {"z_um", "G_per_pixel"}
+    z, G = data["z_um"], data["G_per_pixel"]
+    assert len(z) == len(G) == 111
+    assert z[0] == pytest.approx(-2300.0) and z[-1] == pytest.approx(2100.0)
+    assert all(b - a == pytest.approx(40.0) for a, b in zip(z, z[1:]))
+    peak = max(range(len(G)), key=G.__getitem__)
+    assert abs(z[peak]) <= 40.0  # Fig. 3: a single optimum at focus
+    assert G[peak] > 5 * max(G[0], G[-1])

@@ -1,0 +1,442 @@
+"""Tests for core.features: the 7-tap gradient, L_I (eqs. 8-12), the defocus model (eqs. 13-26),
+the gradient-energy feature (eqs. 16-21), the focus-side logic and the photometric feature."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.control import Gains, HybridLaw
+from core.defocus import gaussian_blur
+from core.features import (
+    DERIVATIVE_NOISE_GAIN,
+    DefocusModel,
+    FocusSide,
+    GradientEnergyFeature,
+    Intrinsics,
+    PhotometricFeature,
+    crop,
+    gradient_energy,
+    image_gradient,
+    luminance_interaction,
+    spatial_dG_dsigma,
+)
+from core.servo import TrialConfig, build_microscope
+
+H, W = 240, 320
+M_PX_PER_M = 40e3  # Optics.defocus_px_per_m
+
+
+def _smooth_random(seed: int = 1, blur: float = 2.0) -> np.ndarray:
+    """A seeded Gaussian-blurred white-noise image: structure at the scale defocus acts on."""
+    r = np.random.default_rng(seed).standard_normal((H, W)).astype(np.float32)
+    return (128.0 + 40.0 * cv2.GaussianBlur(r, (0, 0), blur, borderType=cv2.BORDER_REFLECT)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def smooth_random() -> np.ndarray:
+    return _smooth_random()
+
+
+@pytest.fixture(scope="module")
+def microscope():
+    """Noise-free 320x240 microscope over the default procedural die."""
+    return build_microscope(TrialConfig(noise=0.0, width_px=W, height_px=H))
+
+
+# ----------------------------------------------------------------------------------------
+# image_gradient
+# ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("a, b", [(0.7, -1.3), (-2.0, 0.25), (3.0, 0.0), (0.0, 5.0)])
+def test_gradient_of_a_ramp_is_its_slope(a, b):
+    """Unit gain on a linear ramp; gu along j (columns), gv along i (rows), positive uphill."""
+    ii, jj = np.mgrid[0:64, 0:80].astype(np.float32)
+    img = (100.0 + a * jj + b * ii).astype(np.float32)
+    gu, gv = image_gradient(img)
+    inner = (slice(3, -3), slice(3, -3))  # the 7-tap filter reaches 3 px; the edge is mirrored
+    np.testing.assert_allclose(gu[inner], a, atol=2e-4)
+    np.testing.assert_allclose(gv[inner], b, atol=2e-4)
+
+
+def test_gradient_matches_visp_formula_on_random_uint8():
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 256, size=(40, 50), dtype=np.uint8)
+    gu, gv = image_gradient(img)
+    assert gu.dtype == np.float32 and gv.dtype == np.float32 and gu.shape == img.shape
+    I = img.astype(np.float64)
+    for i, j in [(3, 3), (10, 17), (20, 25), (36, 46), (25, 8)]:
+        hu = (2047 * (I[i, j + 1] - I[i, j - 1]) + 913 * (I[i, j + 2] - I[i, j - 2])
+              + 112 * (I[i, j + 3] - I[i, j - 3])) / 8418
+        hv = (2047 * (I[i + 1, j] - I[i - 1, j]) + 913 * (I[i + 2, j] - I[i - 2, j])
+              + 112 * (I[i + 3, j] - I[i - 3, j])) / 8418
+        assert gu[i, j] == pytest.approx(hu, abs=1e-4)
+        assert gv[i, j] == pytest.approx(hv, abs=1e-4)
+
+
+def test_gradient_energy_is_mean_squared_gradient_over_feature_pixels(smooth_random):
+    gu, gv = image_gradient(smooth_random)
+    g = crop(gu.astype(np.float64), 10) ** 2 + crop(gv.astype(np.float64), 10) ** 2
+    assert gradient_energy(smooth_random) == pytest.approx(g.mean(), rel=1e-5)
+
+
+# ----------------------------------------------------------------------------------------
+# L_I (eqs. 8-12) against brightness constancy
+# ----------------------------------------------------------------------------------------
+
+def _scene(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Smooth analytic image (pixel coordinates u = column, v = row): periods >= 300 px so that
+    the 7-tap filter's gain error (about 0.5 w^2) stays near 1e-4."""
+    return (128.0
+            + 40.0 * np.sin(2 * np.pi * (u / 347.0 + v / 419.0) + 0.3)
+            + 30.0 * np.cos(2 * np.pi * (u / 389.0 - v / 307.0))
+            + 50.0 * np.exp(-((u - 140.0) ** 2 + (v - 100.0) ** 2) / (2 * 55.0**2)))
+
+
+def _Lx(x, y, Z):
+    """Eq. 8 with ViSP's vz column: rows (x_dot, y_dot) per camera velocity component."""
+    one = np.ones_like(x)
+    zero = np.zeros_like(x)
+    return (np.stack([-one / Z, zero, x / Z, x * y, -(1 + x * x), y]),
+            np.stack([zero, -one / Z, y / Z, 1 + y * y, -x * y, -x]))
+
+
+@pytest.mark.parametrize("k", [
+    Intrinsics(px=20000.0, py=20000.0, u0=W / 2, v0=H / 2, depth_m=0.1),  # the microscope's
+    Intrinsics(px=260.0, py=240.0, u0=150.0, v0=130.0, depth_m=0.5),  # wide angle: x y terms matter
+], ids=["microscope", "wide-angle"])
+def test_luminance_interaction_matches_brightness_constancy(k):
+    """dI/dt of the analytically warped image I(x - x_dot dt) equals L_I v, column by column."""
+    border = 10
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    img = _scene(uu, vv).astype(np.float32)
+    L = luminance_interaction(*image_gradient(img), k, border)
+    assert L.shape == ((H - 2 * border) * (W - 2 * border), 6) and L.dtype == np.float32
+    u, v = crop(uu, border), crop(vv, border)
+    x, y = (u - k.u0) / k.px, (v - k.v0) / k.py
+    Lx, Ly = _Lx(x, y, k.depth_m)
+    errors = []
+    for c in range(6):
+        # scale each velocity so the largest pixel displacement rate is ~1 px per unit time
+        speed = np.max(np.hypot(k.px * Lx[c], k.py * Ly[c]))
+        h = 1e-3 / speed
+        du, dv = k.px * Lx[c] * h, k.py * Ly[c] * h
+        fd = (_scene(u - du, v - dv) - _scene(u + du, v + dv)) / (2 * h)  # (I(+h) - I(-h)) / 2h
+        rel = np.linalg.norm(L[:, c] - fd.ravel()) / np.linalg.norm(fd)
+        errors.append(rel)
+    assert max(errors) <= 1e-3, errors
+
+
+def test_luminance_interaction_row_order_is_row_major():
+    """Row r of L_I belongs to feature pixel (i, j) = divmod(r, width) + border (ViSP's order)."""
+    k = Intrinsics(300.0, 300.0, 40.0, 30.0, 1.0)
+    rng = np.random.default_rng(3)
+    gu = rng.standard_normal((60, 80)).astype(np.float32)
+    gv = rng.standard_normal((60, 80)).astype(np.float32)
+    L = luminance_interaction(gu, gv, k, border=5)
+    for i, j in [(5, 5), (5, 74), (54, 5), (30, 41)]:
+        r = (i - 5) * 70 + (j - 5)
+        x, y = (j - k.u0) / k.px, (i - k.v0) / k.py
+        Ix, Iy = gu[i, j] * k.px, gv[i, j] * k.py
+        Lx, Ly = _Lx(np.array(x), np.array(y), k.depth_m)
+        np.testing.assert_allclose(L[r], -(Ix * Lx + Iy * Ly), rtol=1e-5, atol=1e-3)
+
+
+# ----------------------------------------------------------------------------------------
+# DefocusModel (eqs. 13-26)
+# ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def model(smooth_random) -> DefocusModel:
+    return DefocusModel(smooth_random)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 1.5, 3.0, 6.0, 20.0])
+def test_dG_dsigma_matches_finite_differences(model, sigma):
+    h = 1e-4 * sigma
+    fd = (model.G(sigma + h) - model.G(sigma - h)) / (2 * h)
+    assert model.dG_dsigma(sigma) == pytest.approx(fd, rel=1e-3)
+
+
+@pytest.mark.parametrize("sigma", [1.5, 3.0, 6.0])
+def test_model_matches_spatial_eqs_22_26(smooth_random, model, sigma):
+    """The Fourier model against the literal image-domain eqs. 22-26.
+
+    They differ only at the frame edge (mirror extension 7 px in vs BORDER_REFLECT at the
+    edge, and a 3 px wider region): measured |rel| <= 0.94 % for G and <= 0.67 % for dG/dsigma
+    on this image, so 2 % is an honest bound.
+    """
+    G_sp, dG_sp = spatial_dG_dsigma(smooth_random, sigma)
+    assert model.G(sigma) == pytest.approx(G_sp, rel=2e-2)
+    assert model.dG_dsigma(sigma) == pytest.approx(dG_sp, rel=2e-2)
+    assert dG_sp < 0
+
+
+def test_spatial_reference_derivative_matches_its_own_finite_differences(smooth_random):
+    """Eqs. 24-26 (kernel derivative) against central differences of the blurred-image G."""
+    sigma, h = 3.0, 1e-3
+    fd = (spatial_dG_dsigma(smooth_random, sigma + h)[0] - spatial_dG_dsigma(smooth_random, sigma - h)[0]) / (2 * h)
+    assert spatial_dG_dsigma(smooth_random, sigma)[1] == pytest.approx(fd, rel=1e-4)  # measured 1.3e-6
+
+
+def test_curvature_near_focus(model):
+    """G(sigma) ~ G(0) - c sigma^2 for small sigma."""
+    h = 1e-3
+    assert model.curvature() == pytest.approx((model.G0 - model.G(h)) / h**2, rel=1e-3)
+
+
+def test_model_G0_is_the_measured_energy(smooth_random, model):
+    assert model.G(0.0) == model.G0
+    assert model.G0 == pytest.approx(gradient_energy(smooth_random), rel=1e-2)  # measured 0.32 %
+
+
+def test_G_decreases_with_sigma(model):
+    sig = np.concatenate([[0.0], np.geomspace(0.05, 100.0, 60)])
+    G = np.array([model.G(s) for s in sig])
+    assert np.all(np.diff(G) < 0)
+    assert all(model.dG_dsigma(s) < 0 for s in sig[1:])
+    assert model.dG_dsigma(0.0) == 0.0  # G is even in sigma
+
+
+@pytest.mark.parametrize("sigma", [0.2, 0.8, 2.0, 5.0, 13.0, 40.0])
+def test_sigma_from_ratio_inverts_G(model, sigma):
+    ratio = model.G(sigma) / model.G0
+    assert model.sigma_from_ratio(ratio) == pytest.approx(sigma, rel=1e-3)  # measured <= 1.6e-4
+
+
+def test_sigma_from_ratio_is_zero_at_or_above_focus(model):
+    assert model.sigma_from_ratio(1.0) == 0.0
+    assert model.sigma_from_ratio(1.2) == 0.0
+
+
+def test_noise_variance_is_removed_from_the_spectrum(microscope):
+    """A model built from a noisy image with the noise variance given describes the clean one.
+
+    (The clamped spectral subtraction leaves a positive residual where the scene spectrum is
+    weaker than the noise: 25 % of the floor here, 44 % on the low-contrast smooth-random
+    image; relative to this microscope image's G it is 0.5 %.)
+    """
+    clean = microscope.render(np.zeros(6)).astype(np.float32)
+    noisy = clean + np.random.default_rng(5).normal(0.0, 3.0, clean.shape).astype(np.float32)
+    c, d, raw = DefocusModel(clean), DefocusModel(noisy, noise_var_grey2=9.0), DefocusModel(noisy)
+    assert raw.G0 - c.G0 == pytest.approx(DERIVATIVE_NOISE_GAIN * 9.0, rel=0.25)
+    assert abs(d.G0 / c.G0 - 1) < 0.01
+    for sigma in (0.5, 1.0, 2.0):
+        assert abs((d.G(sigma) / d.G0) / (c.G(sigma) / c.G0) - 1) < 0.01
+
+
+# ----------------------------------------------------------------------------------------
+# GradientEnergyFeature (eqs. 16-21, 28)
+# ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def gradient_feature(microscope) -> GradientEnergyFeature:
+    return GradientEnergyFeature(microscope.render(np.zeros(6)).astype(np.float32), M_PX_PER_M)
+
+
+def test_L_G_is_m_dG_dsigma_with_side_sign(gradient_feature, microscope):
+    img = microscope.render(np.array([0, 0, 60e-6, 0, 0, 0]))
+    above, below = gradient_feature.measure(img, +1.0), gradient_feature.measure(img, -1.0)
+    f = gradient_feature
+    expected = M_PX_PER_M * f.G_desired / f.model.G0 * f.model.dG_dsigma(above.sigma_px)
+    assert above.L_G == pytest.approx(expected, rel=1e-9)
+    assert above.L_G < 0 < below.L_G  # side +1: G falls as z grows away from focus
+    assert below.L_G == pytest.approx(-above.L_G)
+    assert above.e_G == below.e_G < 0
+    assert above.sigma_px > 0 and above.distance_m == pytest.approx(above.sigma_px / M_PX_PER_M)
+
+
+@pytest.mark.parametrize("z", [40e-6, 90e-6])
+def test_L_G_matches_finite_difference_of_G_over_stage_z(gradient_feature, microscope, z):
+    """dG/dz of rendered (noise-free) images against L_G (side +1 above focus).
+
+    Measured: -0.5 % at 40 µm (sigma 1.6 px), +1.8 % at 90 µm (3.6 px). The points avoid
+    sigma = 2.5 and 5 px, where core.defocus.gaussian_blur jumps (see test_microscope).
+    """
+    h = 2e-6
+    G = lambda zz: gradient_feature.energy(microscope.render(np.array([0, 0, zz, 0, 0, 0])))
+    fd = (G(z + h) - G(z - h)) / (2 * h)
+    L_G = gradient_feature.measure(microscope.render(np.array([0, 0, z, 0, 0, 0])), +1.0).L_G
+    assert fd < 0
+    assert L_G == pytest.approx(fd, rel=0.1)
+
+
+@pytest.mark.parametrize("d", [20e-6, 100e-6])
+@pytest.mark.parametrize("side", [+1.0, -1.0])
+def test_z_step_points_to_focus_with_the_right_size(gradient_feature, microscope, d, side):
+    """Image rendered at z = side*d (noise off): eq. 28's step goes towards focus.
+
+    Its raw size -e_G / L_G is the Newton step of a saturating curve: 0.76-0.80 d at 20 µm
+    but ~10 d at 100 µm (G has almost flattened), which is why the servo bounds it by the
+    distance implied by sigma (eq. 15). That distance is within 5 % of d (measured <= 2.9 %)
+    and the bounded step of the hybrid law is within a factor 2 of d.
+    """
+    img = microscope.render(np.array([0, 0, side * d, 0, 0, 0]))
+    meas = gradient_feature.measure(img, side)
+    raw_step = -meas.e_G / meas.L_G
+    assert np.sign(raw_step) == -side
+    assert meas.distance_m == pytest.approx(d, rel=0.05)
+    if d <= 20e-6:
+        assert 0.5 * d <= abs(raw_step) <= 2 * d
+    gains = Gains()
+    law = HybridLaw(gains, np.array([5e-3] * 3 + [0.17] * 3))
+    step = law.z_rate(meas.e_G / meas.L_G, gains.lam_z * gains.dt_s * meas.distance_m) * gains.dt_s
+    assert np.sign(step) == -side
+    assert 0.5 * d <= abs(step) <= 2 * d
+
+
+def test_energy_removes_the_expected_noise_floor(microscope):
+    """With the photon-transfer curve supplied, G of a noisy image matches the noise-free G."""
+    clean = microscope.render(np.zeros(6)).astype(np.float32)
+    rng = np.random.default_rng(11)
+    noisy = clean + rng.normal(0.0, 2.0, clean.shape).astype(np.float32)
+    f = GradientEnergyFeature(clean, M_PX_PER_M, noise_variance=lambda grey: 4.0)
+    f0 = GradientEnergyFeature(clean, M_PX_PER_M)
+    assert abs(f.energy(noisy) - f0.energy(clean)) < 0.01 * f0.energy(clean)
+    assert f0.energy(noisy) - f0.energy(clean) > 1.0  # the floor (~1.6 grey^2/px^2) is real
+
+
+# ----------------------------------------------------------------------------------------
+# FocusSide
+# ----------------------------------------------------------------------------------------
+
+def test_focus_side_prior():
+    assert FocusSide(0.3).side == 1.0 and FocusSide(-2.0).side == -1.0 and FocusSide(0.0).side == 1.0
+    assert not FocusSide().confirmed
+
+
+def test_focus_side_flips_when_G_opposes_the_prediction():
+    fs, noise = FocusSide(1.0), 1.0
+    assert fs.update(100.0, 0.0, noise) is False  # first call only records the reference
+    # we predicted G would rise by 10 (step towards focus), it fell by 10: wrong side
+    assert fs.update(90.0, +10.0, noise) is True
+    assert fs.side == -1.0 and fs.flips == 1 and not fs.confirmed
+    # now a rise as predicted confirms
+    assert fs.update(100.0, +8.0, noise) is False
+    assert fs.side == -1.0 and fs.confirmed and fs.flips == 1
+
+
+def test_focus_side_confirms_when_G_follows_the_prediction():
+    fs = FocusSide(-1.0)
+    fs.update(50.0, 0.0, 0.5)
+    assert fs.update(45.0, -6.0, 0.5) is False
+    assert fs.confirmed and fs.side == -1.0 and fs.flips == 0
+
+
+def test_focus_side_ignores_sub_noise_changes_but_accumulates_them():
+    fs, noise = FocusSide(1.0), 1.0
+    threshold = 3.0 * np.sqrt(2.0) * noise
+    fs.update(100.0, 0.0, noise)
+    assert fs.update(100.0 - 0.9 * threshold, +5.0, noise) is False  # opposite, but within noise
+    assert fs.side == 1.0 and not fs.confirmed
+    # the change since the reference keeps accumulating: now 1.8 thresholds below it
+    assert fs.update(100.0 - 1.8 * threshold, +5.0, noise) is True
+    assert fs.side == -1.0
+
+
+def test_focus_side_needs_a_prediction():
+    fs = FocusSide(1.0)
+    fs.update(100.0, 0.0, 1.0)
+    assert fs.update(50.0, 0.0, 1.0) is False  # a large change but no z step was predicted
+    assert fs.side == 1.0 and not fs.confirmed
+
+
+@settings(derandomize=True, deadline=None, max_examples=50)
+@given(distance=st.floats(1e-7, 5e-3), probe=st.floats(1e-6, 2e-4))
+def test_step_limit(distance, probe):
+    fs = FocusSide(1.0, probe_m=probe)
+    lim = fs.step_limit(distance)
+    assert lim == pytest.approx(min(max(probe, min(0.1 * distance, 2 * probe)), distance))
+    assert lim <= distance and lim <= 2 * probe * (1 + 1e-12)
+    assert lim >= min(probe, distance)
+    fs.confirmed = True
+    assert fs.step_limit(distance) == distance
+
+
+# ----------------------------------------------------------------------------------------
+# PhotometricFeature (eqs. 6-12)
+# ----------------------------------------------------------------------------------------
+
+K_MICRO = Intrinsics(px=20000.0, py=20000.0, u0=W / 2, v0=H / 2, depth_m=0.1)
+
+
+@pytest.fixture(scope="module")
+def pair(microscope):
+    desired = microscope.render(np.zeros(6)).astype(np.float32)
+    current = microscope.render(np.array([3e-6, -2e-6, 10e-6, 0, 0, 0.002]))
+    return desired, current
+
+
+def test_error_is_current_minus_desired_over_cropped_pixels(pair):
+    desired, current = pair
+    f = PhotometricFeature(desired, K_MICRO)
+    e = f.error(current)
+    expected = (current.astype(np.float32)[10:-10, 10:-10] - desired[10:-10, 10:-10]).ravel()
+    np.testing.assert_array_equal(e, expected)
+    assert f.size == e.size == (H - 20) * (W - 20)
+    assert np.all(f.error(desired) == 0)
+
+
+@pytest.mark.parametrize("mode", ["desired", "current", "mean"])
+def test_normal_equations_equal_naive_products(pair, mode):
+    desired, current = pair
+    f = PhotometricFeature(desired, K_MICRO, mode=mode)
+    e = f.error(current)
+    LtL, Lte = f.normal_equations(current, e)
+    L_des = luminance_interaction(*image_gradient(desired), K_MICRO, 10).astype(np.float64)
+    L_cur = luminance_interaction(*image_gradient(current.astype(np.float32)), K_MICRO, 10).astype(np.float64)
+    L = {"desired": L_des, "current": L_cur, "mean": 0.5 * (L_des + L_cur)}[mode]
+    np.testing.assert_allclose(f.interaction_matrix(current), L, rtol=1e-6, atol=1e-6 * np.abs(L).max())
+    np.testing.assert_allclose(LtL, L.T @ L, rtol=1e-5, atol=1e-9 * np.abs(L.T @ L).max())
+    np.testing.assert_allclose(Lte, L.T @ e.astype(np.float64), rtol=1e-4, atol=1e-6 * np.abs(L.T @ e).max())
+    assert LtL.dtype == np.float64 and Lte.dtype == np.float64 and LtL.shape == (6, 6) and Lte.shape == (6,)
+
+
+def test_saturated_pixels_carry_no_error(pair):
+    desired, current = pair
+    f = PhotometricFeature(desired, K_MICRO)
+    img = np.array(current, np.uint8)
+    img[50:60, 70:90] = 255
+    e = f.error(img)
+    sat = crop(img, 10).ravel() == 255
+    assert sat.sum() >= 200
+    assert np.all(e[sat] == 0)
+    np.testing.assert_array_equal(e[~sat], (crop(img, 10).astype(np.float32) - crop(desired, 10)).ravel()[~sat])
+
+
+def test_light_compensation_cancels_a_gain_change(pair):
+    desired, _ = pair
+    brighter = 1.3 * desired
+    on = PhotometricFeature(desired, K_MICRO, light_compensation=True)
+    off = PhotometricFeature(desired, K_MICRO, light_compensation=False)
+    assert np.max(np.abs(on.error(brighter))) < 1e-3
+    np.testing.assert_allclose(off.error(brighter), 0.3 * crop(desired, 10).ravel(), rtol=1e-5, atol=1e-4)
+
+
+def test_mode_validation():
+    img = np.zeros((100, 100), np.float32)
+    with pytest.raises(ValueError):
+        PhotometricFeature(img, K_MICRO, mode="median")
+    for mode in ("current", "mean"):
+        with pytest.raises(ValueError):
+            PhotometricFeature(img, K_MICRO, mode=mode).interaction_matrix(None)
+
+
+def test_set_blur_blurs_the_reference_and_widens_the_border(pair):
+    desired, _ = pair
+    f = PhotometricFeature(desired, K_MICRO)
+    assert f.border == 10 and f.blur_px == 0.0
+    f.set_blur(8.0)
+    assert f.border == 16 and f.blur_px == 8.0
+    assert f.size == (H - 32) * (W - 32) == f.L_desired.shape[0]
+    np.testing.assert_array_equal(f.desired, gaussian_blur(desired, 8.0))
+    e = f.error(desired)  # the sharp desired image no longer matches the blurred reference
+    assert e.size == f.size and np.abs(e).max() > 1.0
+    f.set_blur(8.5)  # within 10 %: no rebuild
+    assert f.blur_px == 8.0
+    f.set_blur(0.2)  # below 0.3 px counts as sharp
+    assert f.blur_px == 0.0 and f.border == 10
+    np.testing.assert_array_equal(f.error(desired), 0)

@@ -1,0 +1,216 @@
+"""Tests for core.microscope (projection, defocus eq. 15, exposure and noise) and core.defocus."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.defocus import gaussian_blur
+from core.features import image_gradient
+from core.servo import TrialConfig, build_microscope
+from tests.conftest import SMALL_H, SMALL_W, small_microscope
+
+M = 40e3  # Optics.defocus_px_per_m
+GREY_AT_UNIT_ALBEDO = 0.8 * 255.0  # exposure_fill * full scale, light level 1
+CENTRE = np.array([[SMALL_W / 2, SMALL_H / 2]])
+
+
+@pytest.fixture(scope="module")
+def textured():
+    """Noise-free 320x240 microscope over the default procedural die."""
+    return build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H))
+
+
+def _pose(x=0.0, y=0.0, z=0.0, rx=0.0, ry=0.0, rz=0.0):
+    return np.array([x, y, z, rx, ry, rz], float)
+
+
+# ----------------------------------------------------------------------------------------
+# rendering and exposure
+# ----------------------------------------------------------------------------------------
+
+def test_render_is_uint8_of_the_configured_size(textured):
+    img = textured.render(_pose(z=100e-6))
+    assert img.dtype == np.uint8 and img.shape == (SMALL_H, SMALL_W)
+    assert img.std() > 5  # the die's texture is visible
+
+
+def test_render_is_deterministic_for_a_seed(flat_die):
+    a, b, c = (small_microscope(flat_die, noise=1.0, seed=s) for s in (3, 3, 4))
+    q = _pose(z=20e-6)
+    first = a.render(q)
+    np.testing.assert_array_equal(first, b.render(q))
+    assert np.any(first != c.render(q))
+    assert np.any(a.render(q) != first)  # successive frames get fresh noise
+
+
+@pytest.fixture(scope="module")
+def sensor_microscope(flat_die):
+    """One 320x240 microscope over the uniform die; tests set light_level / noise_scale."""
+    return small_microscope(flat_die, noise=1.0, seed=1)
+
+
+def _expose(m, light, noise, seed=1):
+    m.light_level, m.noise_scale = light, noise
+    m._rng = np.random.Generator(np.random.PCG64(seed))
+    return m
+
+
+@pytest.mark.parametrize("light", [1.0, 0.8, 0.6])
+def test_noise_free_uniform_die_has_the_expected_grey(sensor_microscope, light):
+    m = _expose(sensor_microscope, light, 0.0)
+    img = m.render(_pose(z=300e-6, rz=0.01))
+    expected = int(np.floor(0.5 * light * GREY_AT_UNIT_ALBEDO + 0.5))
+    assert np.all(img == expected)
+
+
+def test_noise_free_grey_follows_albedo():
+    from tests.conftest import uniform_die
+
+    img = small_microscope(uniform_die(0.4), noise=0.0, width=64, height=64).render(_pose())
+    assert np.all(img == 82)  # 0.4 * 204 = 81.6
+
+
+@pytest.mark.parametrize("light", [0.5, 1.0, 1.5])
+def test_noise_mean_and_variance_follow_the_sensor_model(sensor_microscope, light):
+    """Shot + read noise in grey^2: grey * g + (read_e * g)^2, plus 1/12 for 8-bit rounding."""
+    m = _expose(sensor_microscope, light, 1.0)
+    s = m.config.sensor
+    frames = np.stack([m.render(_pose()) for _ in range(3)]).astype(np.float64)
+    grey = 0.5 * light * GREY_AT_UNIT_ALBEDO
+    expected_var = grey * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2 + 1.0 / 12.0
+    assert frames.mean() == pytest.approx(grey, abs=0.05)
+    assert frames.var() == pytest.approx(expected_var, rel=0.02)  # measured <= 0.13 %
+    assert float(m.noise_std_grey(np.float64(grey))) ** 2 == pytest.approx(expected_var, rel=1e-9)
+
+
+def test_noise_scale_scales_the_temporal_noise(sensor_microscope):
+    m = _expose(sensor_microscope, 1.0, 2.0)
+    s = m.config.sensor
+    grey = 0.5 * GREY_AT_UNIT_ALBEDO
+    var = m.render(_pose()).astype(np.float64).var()
+    assert var == pytest.approx(4 * (grey * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2) + 1 / 12, rel=0.03)
+
+
+def test_high_light_clips_at_255(sensor_microscope):
+    m = _expose(sensor_microscope, 3.0, 1.0)
+    img = m.render(_pose())
+    assert np.all(img == 255)  # 306 grey requested: clipped, not wrapped
+
+
+# ----------------------------------------------------------------------------------------
+# defocus geometry (eq. 15)
+# ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("z", [-2e-3, -300e-6, 0.0, 150e-6, 2.5e-3])
+def test_defocus_sigma_is_m_times_distance_to_focus(flat_microscope, z):
+    T = flat_microscope.die_in_camera(_pose(z=z))
+    assert flat_microscope.depth(T, CENTRE)[0] == pytest.approx(0.1 - z, abs=1e-12)
+    assert flat_microscope.defocus_sigma(T, CENTRE)[0] == pytest.approx(M * abs(z), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("q0", [
+    _pose(z=200e-6),
+    _pose(z=-200e-6),
+    _pose(x=100e-6, y=-50e-6, z=300e-6, rx=0.02, ry=-0.01, rz=0.03),
+])
+def test_dsigma_dz_is_m_at_the_view_centre(flat_microscope, q0):
+    h = 1e-6
+    sig = lambda dz: flat_microscope.defocus_sigma(flat_microscope.die_in_camera(q0 + _pose(z=dz)), CENTRE)[0]
+    fd = (sig(h) - sig(-h)) / (2 * h)
+    assert fd == pytest.approx(M * np.sign(q0[2]), rel=1e-6)
+
+
+def test_tilted_die_blurs_unevenly(flat_microscope):
+    """rx tilts the die about the pivot (on the focal plane): sigma ~ m |y_F tan(rx)| by row."""
+    rx = np.deg2rad(2.0)
+    T = flat_microscope.die_in_camera(_pose(rx=rx))
+    rows = np.array([0.0, 60.0, 120.0, 180.0, 239.0])
+    uv = np.column_stack([np.full(5, SMALL_W / 2), rows])
+    sigma = flat_microscope.defocus_sigma(T, uv)
+    expected = M * np.abs((rows - SMALL_H / 2) * 5e-6 * np.tan(rx))
+    np.testing.assert_allclose(sigma, expected, rtol=0.02, atol=1e-3)
+    assert sigma[0] > 0.8 and sigma[2] < 1e-3
+    # no variation along a row for a pure rx tilt
+    left_right = flat_microscope.defocus_sigma(T, np.array([[0.0, 10.0], [SMALL_W - 1.0, 10.0]]))
+    assert left_right[0] == pytest.approx(left_right[1], rel=1e-6)
+
+
+def test_tilted_die_image_is_sharp_on_the_tilt_axis_only(textured):
+    """Band gradient energy of a 5-degree rx tilt against the flat die (noise off)."""
+    def band_energy(img):
+        gu, gv = image_gradient(img.astype(np.float32))
+        g = (gu.astype(np.float64) ** 2 + gv ** 2)[:, 10:-10]
+        return np.array([g[10:40].mean(), g[105:135].mean(), g[-40:-10].mean()])
+
+    flat = band_energy(textured.render(_pose()))
+    tilted = band_energy(textured.render(_pose(rx=np.deg2rad(5.0))))
+    ratio = tilted / flat
+    assert ratio[1] > 0.9  # on the tilt axis: sigma < 0.2 px
+    assert ratio[0] < 0.6 and ratio[2] < 0.6  # 100 px away: sigma ~ 1.5-2 px
+
+
+# ----------------------------------------------------------------------------------------
+# the field of view
+# ----------------------------------------------------------------------------------------
+
+def test_die_covers_view(textured):
+    """10 mm x 5 mm die, 1.6 mm x 1.2 mm view (320x240 at 5 µm)."""
+    assert textured.die_covers_view(_pose())
+    assert textured.die_covers_view(_pose(x=4.0e-3))
+    assert textured.die_covers_view(_pose(y=-1.5e-3, rz=np.deg2rad(20)))
+    assert not textured.die_covers_view(_pose(x=4.5e-3))
+    assert not textured.die_covers_view(_pose(x=6e-3))
+    assert not textured.die_covers_view(_pose(y=-6e-3))
+    assert not textured.die_covers_view(_pose(y=2.0e-3))
+
+
+# ----------------------------------------------------------------------------------------
+# core.defocus.gaussian_blur: eq. 14 at every scale
+# ----------------------------------------------------------------------------------------
+
+def _delta_moments(sigma, n_phases=16, size=256):
+    """(mass, mean centroid shift, position-averaged variance about the true position)."""
+    mass, shift, var = [], [], []
+    jj = np.arange(size)
+    for off in range(n_phases):
+        img = np.zeros((size, size), np.float32)
+        c = size // 2 - 8 + off
+        img[c, c] = 1.0
+        b = gaussian_blur(img, sigma).astype(np.float64)
+        px = b.sum(axis=0)
+        mass.append(px.sum())
+        px = px / px.sum()
+        shift.append(px @ jj - c)
+        var.append(px @ (jj - c) ** 2)
+    return np.mean(mass), np.mean(shift), np.mean(var)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 1.0, 2.0, 2.6, 3.3, 5.0, 12.0])
+def test_gaussian_blur_has_the_requested_variance(sigma):
+    """Blur a delta: mass 1, no bias, second moment sigma^2 (2 % in variance, 1 % in sigma).
+
+    The point-spread function of the downsampling branch (sigma > 2.5) depends on where the
+    delta falls in the block grid, so the moments are averaged over 16 positions: that is the
+    kernel an image sees. The exact branches measure within 0.04 %.
+    """
+    mass, shift, var = _delta_moments(sigma)
+    assert mass == pytest.approx(1.0, abs=1e-4)
+    assert abs(shift) < 0.01
+    assert var == pytest.approx(sigma**2, rel=0.02)
+
+
+def test_gaussian_blur_is_continuous_in_sigma():
+    """No jump where the implementation switches method (2.5 px) or downsampling factor (5 px)."""
+    for s in (0.7, 2.5, 5.0, 10.0):
+        lo = _delta_moments(s * (1 - 1e-4))[2]
+        hi = _delta_moments(s * (1 + 1e-4))[2]
+        assert hi == pytest.approx(lo, rel=5e-3), f"jump at sigma = {s}: variance {lo:.3f} -> {hi:.3f}"
+
+
+def test_gaussian_blur_identity_below_threshold():
+    img = np.random.default_rng(0).random((32, 32)).astype(np.float32)
+    assert gaussian_blur(img, 0.0) is img
+    out = gaussian_blur(img, 0.5)
+    assert out.shape == img.shape and out.dtype == np.float32
+    assert out.mean() == pytest.approx(img.mean(), rel=1e-3)

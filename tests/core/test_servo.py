@@ -1,0 +1,215 @@
+"""Tests for core.servo: whole trials (paper Sec. IV-C), stepping, light changes, teaching a new
+desired pose, configuration validation and the per-iteration records."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from core.cli import UsageError, write_records
+from core.control import Gains
+from core.scenarios import offsets_from_um_deg, scenario_config
+from core.servo import IterationRecord, ServoRunner, TrialConfig
+from core.stage import UnreachablePose
+
+SMALL = dict(width_px=320, height_px=240)
+NEAR = (20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01)  # a start offset a few iterations cannot fix
+
+
+@pytest.fixture(scope="module")
+def compare_trial():
+    """Sec. IV-C, hybrid: start 2 mm z and 2 degrees rz from the in-focus desired pose."""
+    runner = ServoRunner(scenario_config("paper-compare"))
+    records = list(runner.run())
+    return runner, records
+
+
+@pytest.fixture
+def small_runner():
+    return ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=50, **SMALL))
+
+
+# ----------------------------------------------------------------------------------------
+# a full trial
+# ----------------------------------------------------------------------------------------
+
+def test_hybrid_paper_compare_converges_accurately(compare_trial):
+    runner, records = compare_trial
+    assert runner.converged and runner.done
+    assert runner.stop_reason.startswith("converged")
+    assert len(records) == runner.iteration < runner.config.max_iterations
+    err = runner.summary()["final_error"]
+    assert abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+    assert abs(err["z_um"]) < 1.0  # the paper: 0.26 µm hybrid vs 1.66 µm intensity only
+    assert abs(err["rz_deg"]) < 0.003
+    assert abs(err["rx_deg"]) < 0.04 and abs(err["ry_deg"]) < 0.04  # the paper's Sec. IV-B bounds
+    np.testing.assert_allclose(list(err.values()), runner.pose_error(), rtol=1e-12)
+    # it really started far away: 2 mm defocus, 2 degrees
+    first = records[0].error_um_deg
+    assert abs(first[2]) == pytest.approx(2000.0, rel=0.01) and abs(first[5]) == pytest.approx(2.0, rel=0.01)
+    assert records[0].sigma_px > 50 and records[-1].sigma_px < 1
+
+
+def test_a_stopped_trial_stays_stopped(compare_trial):
+    runner, records = compare_trial
+    n = len(runner.records)
+    assert runner.step() is None and runner.step() is None
+    assert len(runner.records) == n and list(runner.run()) == []
+
+
+def test_records_csv_has_the_documented_header(compare_trial, tmp_path):
+    runner, _ = compare_trial
+    path = tmp_path / "trial.csv"
+    write_records(path, runner)
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == IterationRecord.FIELDS
+    assert len(rows) == len(runner.records) + 1
+    assert all(len(r) == len(IterationRecord.FIELDS) for r in rows[1:])
+    assert [int(float(r[0])) for r in rows[1:]] == list(range(len(runner.records)))
+    col = {name: i for i, name in enumerate(IterationRecord.FIELDS)}
+    last = runner.records[-1]
+    assert float(rows[-1][col["z_um"]]) == pytest.approx(last.error_um_deg[2])
+    assert float(rows[-1][col["q_rz"]]) == pytest.approx(last.pose[5])
+    assert float(rows[-1][col["light_level"]]) == last.light_level
+
+
+def test_records_parquet_and_bad_extension(compare_trial, tmp_path):
+    runner, _ = compare_trial
+    pq = pytest.importorskip("pyarrow.parquet")
+    write_records(tmp_path / "trial.parquet", runner)
+    table = pq.read_table(tmp_path / "trial.parquet")
+    assert tuple(table.column_names) == IterationRecord.FIELDS and table.num_rows == len(runner.records)
+    with pytest.raises(UsageError):
+        write_records(tmp_path / "trial.json", runner)
+
+
+def test_record_row_matches_fields(compare_trial):
+    runner, _ = compare_trial
+    for rec in runner.records[:3]:
+        assert len(rec.row()) == len(IterationRecord.FIELDS)
+
+
+def test_intensity_only_fails_from_heavy_blur():
+    """Sec. IV-C: from a very blurred start the intensity-only law does not converge."""
+    cfg = scenario_config("paper-compare", method="intensity",
+                          start_offset=offsets_from_um_deg([0, 0, 2800, 0, 0, 2]), max_iterations=150)
+    runner = ServoRunner(cfg)
+    for _ in runner.run():
+        pass
+    assert runner.done and not runner.converged
+    assert runner.stop_reason and not runner.stop_reason.startswith("converged")
+    assert runner.records[0].sigma_px > 100  # it started heavily blurred
+
+
+# ----------------------------------------------------------------------------------------
+# stepping and live changes
+# ----------------------------------------------------------------------------------------
+
+def test_runner_is_steppable():
+    runner = ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=3, **SMALL))
+    assert not runner.done and runner.records == [] and runner.error_image() is None
+    poses = []
+    for k in range(3):
+        rec = runner.step()
+        assert isinstance(rec, IterationRecord) and rec.iteration == k and runner.iteration == k + 1
+        poses.append(rec.pose)
+    assert runner.done and not runner.converged and "max iterations" in runner.stop_reason
+    assert runner.step() is None and len(runner.records) == 3
+    assert poses[0] != poses[1]  # the stage moved between iterations
+    np.testing.assert_allclose(poses[0], np.asarray(runner.config.start), atol=1e-9)
+    assert runner.error_image().shape == (240, 320)
+
+
+def test_set_light_is_seen_in_the_records(small_runner):
+    r0 = small_runner.step()
+    mean0 = float(small_runner.last_image.mean())
+    small_runner.set_light(1.5)
+    r1 = small_runner.step()
+    assert (r0.light_level, r1.light_level) == (1.0, 1.5)
+    assert float(small_runner.last_image.mean()) > 1.3 * mean0
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError):
+            small_runner.set_light(bad)
+    assert small_runner.microscope.light_level == 1.5
+
+
+def test_light_steps_apply_at_their_iteration():
+    runner = ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=4, light_steps=((2, 0.7),), **SMALL))
+    levels = [rec.light_level for rec in runner.run()]
+    assert levels == [1.0, 1.0, 0.7, 0.7]
+
+
+def test_set_gains_reaches_the_law(small_runner):
+    g = Gains(lam=5.0)
+    small_runner.set_gains(g)
+    assert small_runner.law.gains is g and small_runner.gains is g
+
+
+def test_set_desired_unreachable_leaves_the_trial_intact(small_runner):
+    small_runner.step()
+    before = dict(pose=small_runner.stage.pose(), desired=small_runner.desired_pose.copy(),
+                  image=small_runner.desired_image.copy(), T=small_runner.T_cD_desired.copy(),
+                  photometric=small_runner.photometric, n=len(small_runner.records))
+    with pytest.raises(UnreachablePose):
+        small_runner.set_desired(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]))  # z travel is +-3 mm
+    np.testing.assert_array_equal(small_runner.stage.pose(), before["pose"])
+    np.testing.assert_array_equal(small_runner.desired_pose, before["desired"])
+    np.testing.assert_array_equal(small_runner.desired_image, before["image"])
+    np.testing.assert_array_equal(small_runner.T_cD_desired, before["T"])
+    assert small_runner.photometric is before["photometric"]
+    assert not small_runner.done
+    rec = small_runner.step()
+    assert rec is not None and rec.iteration == before["n"] and len(small_runner.records) == before["n"] + 1
+
+
+def test_set_desired_teaches_a_new_pose_and_comes_back(small_runner):
+    small_runner.step()
+    here = small_runner.stage.pose()
+    new = np.array([10e-6, 0.0, 0.0, 0.0, 0.0, 0.0])
+    small_runner.set_desired(new)
+    np.testing.assert_allclose(small_runner.desired_pose, new, atol=1e-9)
+    np.testing.assert_array_equal(small_runner.stage.pose(), here)
+    np.testing.assert_allclose(small_runner.pose_error()[0], (here[0] - new[0]) * 1e6, atol=1e-3)
+
+
+def test_unreachable_start_is_refused():
+    with pytest.raises(UnreachablePose):
+        ServoRunner(TrialConfig(start_offset=(0.0, 0.0, 3.5e-3, 0.0, 0.0, 0.0), **SMALL))
+
+
+# ----------------------------------------------------------------------------------------
+# configuration
+# ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs", [
+    dict(method="newton"),
+    dict(start_offset=(0.0, math.nan, 0.0, 0.0, 0.0, 0.0)),
+    dict(start_offset=(0.0, 0.0, math.inf, 0.0, 0.0, 0.0)),
+    dict(start_offset=(0.0,) * 5),
+    dict(desired=(0.0,) * 7),
+    dict(desired=(math.nan,) * 6),
+    dict(noise=-0.1),
+    dict(noise=math.nan),
+    dict(light_level=0.0),
+    dict(light_level=math.inf),
+    dict(light_steps=((3, 0.0),)),
+    dict(light_steps=((-1, 1.0),)),
+    dict(max_iterations=0),
+    dict(width_px=32),
+    dict(height_px=10),
+], ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
+def test_trial_config_validation(kwargs):
+    with pytest.raises(ValueError):
+        TrialConfig(**kwargs)
+
+
+def test_trial_config_start_is_desired_plus_offset():
+    cfg = TrialConfig(desired=(1e-3, 0, 0, 0, 0, 0), start_offset=(1e-6, 2e-6, 3e-6, 0, 0, 0.01))
+    np.testing.assert_allclose(cfg.start, [1.001e-3, 2e-6, 3e-6, 0, 0, 0.01])
+    assert scenario_config("paper-light").light_steps == ((8, 1.5),)
+    with pytest.raises(ValueError):
+        scenario_config("nope")
