@@ -99,6 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
+
+    from core import reproduce, sweep
+
+    reproduce.add_parser(sub)
+    sweep.add_parser(sub)
     return p
 
 
@@ -209,9 +214,15 @@ COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "ser
 def main(argv: list[str] | None = None) -> int:
     from core.stage import UnreachablePose
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # "--start -500,0,..." would read as an option: glue vector values to their flag.
+    for i in range(len(argv) - 1, 0, -1):
+        if argv[i - 1] in ("--start", "--desired") and argv[i].startswith("-"):
+            argv[i - 1 : i + 1] = [f"{argv[i - 1]}={argv[i]}"]
     try:
         args = build_parser().parse_args(argv)
-        return COMMANDS[args.command](args)
+        handler = getattr(args, "func", None) or COMMANDS[args.command]
+        return handler(args)
     except (UsageError, UnreachablePose, ValueError) as exc:
         print(f"hvslab: error: {exc}", file=sys.stderr)
         return 2

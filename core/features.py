@@ -97,25 +97,34 @@ class PhotometricFeature:
         self.border = border
         self.light_compensation = light_compensation
         self.sharp_desired = np.asarray(desired, np.float32)
-        self.blur_px = -1.0
+        self.blur_px, self.smoothing_px = -1.0, 0.0
+        self.reference_version = 0
+        """Counts rebuilds of the reference: errors at different scales are not comparable."""
         self.set_blur(0.0)
 
-    def set_blur(self, sigma_px: float) -> None:
+    def set_blur(self, sigma_px: float, smoothing_px: float = 0.0) -> None:
         """Compare against I* * f_sigma (eq. 13) instead of I*: the defocus-aware reference.
 
         With the desired image blurred as much as the current one is, e_I measures the
         misalignment alone and L_I is built from gradients of the same scale, which widens the
-        basin while the die is far from focus. Rebuilt only when sigma moves by > 10 %.
+        basin while the die is far from focus. ``smoothing_px`` blurs both images further, for
+        a coarse-to-fine start when the die starts sharp but far off. Rebuilt only when the
+        blur moves by > 10 %.
         """
         sigma_px = 0.0 if sigma_px < 0.3 else float(sigma_px)
-        if self.blur_px >= 0 and abs(sigma_px - self.blur_px) <= max(0.1 * self.blur_px, 0.15):
+        smoothing_px = 0.0 if smoothing_px < 0.3 else float(smoothing_px)
+        total = float(np.hypot(sigma_px, smoothing_px))
+        if (self.blur_px >= 0 and smoothing_px == self.smoothing_px
+                and abs(total - self.blur_px) <= max(0.1 * self.blur_px, 0.15)):
             return
-        self.blur_px = sigma_px
+        self.blur_px, self.smoothing_px = total, smoothing_px
+        self.reference_version += 1
         # Within ~2 sigma of the frame edge the blurred reference lacks the scene outside the
-        # view that blurs into the current image: leave that band out of the feature.
+        # view that defocus blurs into the current image: leave that band out of the feature.
+        # (The smoothing treats both images alike, edges included.)
         h, w = self.sharp_desired.shape
         self.border = min(max(self.base_border, int(np.ceil(2.0 * sigma_px))), min(h, w) // 2 - 16)
-        self.desired = gaussian_blur(self.sharp_desired, sigma_px)
+        self.desired = gaussian_blur(self.sharp_desired, total)
         self._desired_roi = np.ascontiguousarray(crop(self.desired, self.border)).ravel()
         self._desired_mean = float(self._desired_roi.mean())
         self.L_desired = luminance_interaction(*image_gradient(self.desired), self.intrinsics, self.border)
@@ -126,8 +135,10 @@ class PhotometricFeature:
         return self._desired_roi.size
 
     def compensated(self, image: NDArray) -> NDArray[np.float32]:
-        """The current image as float, light-compensated when enabled."""
+        """The current image as float, smoothed as the reference is, light-compensated when enabled."""
         img = np.asarray(image, np.float32)
+        if self.smoothing_px > 0:
+            img = gaussian_blur(img, self.smoothing_px)
         if not self.light_compensation:
             return img
         roi = crop(img, self.border)

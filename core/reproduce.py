@@ -38,7 +38,7 @@ from typing import Callable
 
 import numpy as np
 
-from core.scenarios import SCENARIOS, offsets_from_um_deg, scenario_config, z_sweep
+from core.scenarios import offsets_from_um_deg, scenario_config, z_sweep
 from core.servo import DEG, UM, IterationRecord, ServoRunner, TrialConfig, build_microscope
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")

@@ -67,6 +67,9 @@ class TrialConfig:
     light_compensation: bool = True
     defocus_aware: bool = True
     """Hybrid only: compare with the desired image blurred to the estimated sigma (eq. 13)."""
+    initial_smoothing_px: float = 64.0
+    """Hybrid with ``defocus_aware``: extra blur of both images at the start, halved as the
+    alignment settles (coarse-to-fine), so a sharp start far off still converges."""
     desired_frames: int = 8
     width_px: int = 659
     height_px: int = 494
@@ -164,6 +167,7 @@ class ServoRunner:
         self.records: list[IterationRecord] = []
         self.stop_reason: str | None = None
         self.converged = False
+        self._eI_reference = -1
         self._remaining: list[Array] = []
         self._remaining_std: list[Array] = []
         self._best_eI = math.inf
@@ -176,6 +180,7 @@ class ServoRunner:
         self.focus_side = FocusSide(initial=1.0 if self.stage.pose()[2] >= 0 else -1.0)
         self._z_std = 0.0
         self._z_peak: float | None = None
+        self._smoothing_px, self._settled = float(config.initial_smoothing_px), 0
         self._light_reference = config.light_level
         self.trajectory: list[Array] = []
 
@@ -264,7 +269,7 @@ class ServoRunner:
         side = self.focus_side.side
         meas = self.gradient.measure(image, side)
         if cfg.method == "hybrid" and cfg.defocus_aware:
-            self.photometric.set_blur(meas.sigma_px)
+            self.photometric.set_blur(meas.sigma_px, self._smoothing_px)
         e = self.photometric.error(image)
         LtL, Lte = self.photometric.normal_equations(image, e)
         eI = float(e @ e) / e.size
@@ -303,6 +308,8 @@ class ServoRunner:
         if not np.all(np.isfinite(out.q_dot)) or not math.isfinite(eI):
             self._stop("numerical failure: a non-finite value in the features or the control law")
             return rec
+        if cfg.method == "hybrid" and cfg.defocus_aware:
+            self._refine_scale(out.remaining)
         if self._check_stop(out, meas, noise_G, eI):
             if self.converged and self._z_peak is not None:
                 self._settle_on_peak(q)
@@ -321,6 +328,19 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
+
+    def _refine_scale(self, remaining: Array) -> None:
+        """Coarse-to-fine: halve the smoothing once the estimated remaining image motion is
+        well inside it (twice in a row), down to none."""
+        if self._smoothing_px <= 0:
+            return
+        o = self.microscope.config.optics
+        motion_px = max(float(np.hypot(remaining[0], remaining[1])) / o.pixel_m,
+                        abs(float(remaining[5])) * 0.5 * float(np.hypot(o.width_px, o.height_px)))
+        self._settled = self._settled + 1 if motion_px < 0.25 * self._smoothing_px else 0
+        if self._settled >= 2:
+            self._smoothing_px = 0.0 if self._smoothing_px < 1.0 else 0.5 * self._smoothing_px
+            self._settled = 0
 
     def _settle_on_peak(self, q: Array) -> None:
         """Last move of a converged hybrid trial: z onto the fitted focus peak, without dither."""
@@ -352,6 +372,8 @@ class ServoRunner:
         if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
             self._stop("converged: remaining error within tolerance or noise on every axis", converged=True)
             return True
+        if self.photometric.reference_version != self._eI_reference:
+            self._eI_reference, self._best_eI, self._diverging_streak = self.photometric.reference_version, math.inf, 0
         self._best_eI = min(self._best_eI, eI)
         self._diverging_streak = self._diverging_streak + 1 if eI > rule.divergence_ratio * self._best_eI else 0
         if self._diverging_streak >= rule.divergence_window:

@@ -13,17 +13,18 @@ start ``j`` of box ``B`` under sweep seed ``s`` is drawn from
 ``numpy.random.default_rng([s, crc32(B), j])``, which also gives the trial's noise seed, so
 the same trial gives the same record whichever worker runs it and in whatever order.
 
-Durability: the client writes each finished trial at once as one small JSON file in
-``FILE.parts/`` (``<trial id>.json``, written to a temporary file in the same directory,
-fsynced, then ``os.replace``d, so a file is either absent or complete). Each part holds the
+Durability: the client writes each finished trial at once as one small JSON file,
+``STEM.parts/<trial id>.json`` for ``--out STEM.parquet``, written to a temporary file in the
+same directory, fsynced, then ``os.replace``d, so a file is either absent or complete. Each part holds the
 SHA-256 of its spec; ``--resume`` counts a trial as done only when a part (or a row of an
-earlier FILE.parquet) with the same trial id and spec hash exists, so a resumed sweep with
+earlier STEM.parquet) with the same trial id and spec hash exists, so a resumed sweep with
 other parameters re-runs exactly the trials whose definition changed. When every trial is
-done, the parts are consolidated into FILE.parquet (again via a temporary file and
-``os.replace``), and the summary and the heat map are written beside it.
+done, the parts are consolidated into STEM.parquet (again via a temporary file and
+``os.replace``), and ``STEM_summary.json`` and the heat map ``STEM_heatmap.png`` are written
+beside it. Without ``--resume`` a sweep starts afresh (the old parts are removed).
 
 Dask: a LocalCluster of processes on 127.0.0.1 by default (``--workers`` of them, one thread
-each, BLAS/OpenMP/OpenCV limited to one thread), or an existing cluster with
+each, BLAS/OpenMP/OpenCV limited to one thread, no dashboard), or an existing cluster with
 ``--scheduler tcp://HOST:PORT`` (its workers need hvslab installed). ``--workers 0`` runs the
 trials serially in this process, without Dask. Workers receive the die's spec, not the die,
 and build and cache the die once per process.
@@ -41,14 +42,14 @@ import sys
 import tempfile
 import time
 import zlib
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from core.sample import DieSpec, procedural_die
-from core.servo import DEG, POSE_UNITS, UM, ServoRunner, TrialConfig
+from core.servo import POSE_UNITS, ServoRunner, TrialConfig
 from core.stage import StageLimits, UnreachablePose
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -424,11 +425,13 @@ def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, 
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="sweep", unit="trial",
                disable=not progress, file=sys.stderr, smoothing=0.05)
 
+    converged = [sum(bool(r["converged"]) for r in done.values())]
+
     def finish(rec: dict) -> None:
         write_part(parts, rec)
         done[rec["trial_id"]] = rec
-        ok = sum(r["converged"] for r in done.values())
-        bar.set_postfix_str(f"converged {ok}/{len(done)}", refresh=False)
+        converged[0] += bool(rec["converged"])
+        bar.set_postfix_str(f"converged {converged[0]}/{len(done)}", refresh=False)
         bar.update()
         if on_result is not None:
             on_result(rec)
@@ -654,8 +657,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "sweep", help="Monte-Carlo convergence domain of the servo laws, on Dask",
         description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
-                    "runs from the same starts. Writes FILE.parquet (one row per trial), FILE_heatmap.png, "
-                    "FILE_summary.json; finished trials are kept in FILE.parts/ as they complete.")
+                    "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
+                    "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
+                    "sweep.parts/ the moment it completes.")
     p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
     p.add_argument("--n", type=_int_at_least(1), default=100, help="random starts per box (default 100)")
     p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
@@ -666,7 +670,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_int_at_least(0), default=None,
                    help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
     p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
-    p.add_argument("--resume", action="store_true", help="skip the trials already done in FILE.parts/ or FILE")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
     p.add_argument("--seed", type=_int_at_least(0), default=0, help="sweep seed: the starts and noise seeds")
     p.add_argument("--max-iter", type=_int_at_least(1), default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
