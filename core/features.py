@@ -412,7 +412,7 @@ class FocusPeak:
     the loop adds a small alternating z dither (:attr:`dither_m`), as a focus wobble does.
     """
 
-    def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 16,
+    def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 20,
                  sigma_max_px: float = 0.4, dither_m: float = 0.4e-6):
         self.model, self.m = model, m_px_per_m
         self.window, self.sigma_max_px, self.dither_m = window, sigma_max_px, dither_m

@@ -281,7 +281,6 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(float(image.mean()))
         if isinstance(self.law, HybridLaw):
-            self.focus_peak.add(q[2], meas.G, meas.sigma_px)
             peak = self.focus_peak.estimate(noise_G)
             self._z_peak = None
             if peak is not None and peak[1] < self.config.stop.peak_std_m:
@@ -296,6 +295,10 @@ class ServoRunner:
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
+        if isinstance(self.law, HybridLaw) and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0)):
+            # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
+            # lowers G as defocus would, and would bias the focus-peak fit.
+            self.focus_peak.add(q[2], meas.G, meas.sigma_px)
         t3 = time.perf_counter()
         self.last_image = image
         self.last_measurement = meas
@@ -328,6 +331,12 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
+
+    @staticmethod
+    def _aligned(remaining: Array) -> bool:
+        """The intensity axes' remaining-error estimates (averaged over 4 iterations to tame the
+        noise) are within 1 µm and 0.01° (view-centred twist axes)."""
+        return bool(np.all(np.abs(remaining[[0, 1]]) < 1e-6) and np.all(np.abs(remaining[3:]) < 0.01 * DEG))
 
     def _refine_scale(self, remaining: Array) -> None:
         """Coarse-to-fine: halve the smoothing once the estimated remaining image motion is
