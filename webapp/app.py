@@ -1,0 +1,203 @@
+"""The web lab: ``hvslab serve`` and :func:`build_app`.
+
+Threads: viser's own (websocket loop + callback pool) only post commands to the lab; the lab's
+servo thread owns the core's ServoRunner; a presenter thread turns the lab's snapshots into
+scene and GUI updates at ``frame_hz``. Everything shown lives in ``server.scene`` /
+``server.gui``, so every browser sees the same lab and a late joiner gets the current state.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+import viser
+
+from webapp.blas import set_blas_threads
+from webapp.lab import LabSettings, LabSnapshot, LabState, SetDesiredPose
+from webapp.panels import LabPanels, PanelLayout, notify
+from webapp.scene import LabScene, SceneStyle
+
+_ALL_INTERFACES = ("0.0.0.0", "::", "")
+
+
+@dataclass(frozen=True)
+class AppSettings:
+    lab: LabSettings = field(default_factory=LabSettings)
+    layout: PanelLayout = field(default_factory=PanelLayout)
+    style: SceneStyle = field(default_factory=SceneStyle)
+    frame_hz: float = 30.0
+    """Image and status refresh rate (images are JPEG; ~30 Hz is what a browser drains)."""
+    blas_threads: int | None = 1
+    """OpenBLAS threads for the servo (see webapp.blas); None leaves numpy's default."""
+    scene_hz: float = 2.0
+    """3D scene refresh rate while servoing. Every scene update makes each browser re-render the
+    3D view for a quarter of a second; under software WebGL (no GPU) those frames take the CPU
+    the images need (measured: scene updates at 5 Hz cut the browser's image rate by half).
+    The overview moves slowly, so 2 Hz is enough; paused or stopped, the scene is exact."""
+
+
+class Presenter:
+    """Pushes each new lab snapshot to the scene and the panels, at most ``frame_hz`` times a second."""
+
+    visible_m = 20e-6
+    """Smallest stage translation worth a scene update while servoing (the overview shows ~0.2 mm
+    per pixel; the die filling the view, ~20 µm)."""
+    visible_rad = 3e-4
+    """Smallest stage rotation worth a scene update while servoing (rad)."""
+
+    def __init__(self, lab: LabState, scene: LabScene, panels: LabPanels, frame_hz: float, scene_hz: float = 2.0):
+        self.lab, self.scene, self.panels = lab, scene, panels
+        self.period = 1.0 / frame_hz
+        self.scene_period = 1.0 / scene_hz
+        self._last_scene = -float("inf")
+        self.frames = 0
+        """Snapshots pushed so far (for benchmarks)."""
+        self._shown_version = -1
+        self._shown: dict[str, object] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hvslab-presenter", daemon=True)
+
+    def start(self) -> Presenter:
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        due = time.monotonic()
+        while not self._stop.wait(max(0.0, due - time.monotonic())):
+            due = max(due + self.period, time.monotonic())  # a fixed rate, whatever a tick costs
+            try:
+                self.tick()
+            except Exception:  # keep presenting; the error is on the server's stderr
+                traceback.print_exc(file=sys.stderr)
+                self._stop.wait(0.5)
+
+    def tick(self) -> bool:
+        """Show the latest snapshot if it is new; True if something was pushed."""
+        snap = self.lab.snapshot()
+        if snap.version == self._shown_version and not self.panels.pending:
+            return False
+        self._shown_version = snap.version
+        now = time.monotonic()
+        if not snap.running or now - self._last_scene >= self.scene_period:
+            self._last_scene = now
+            self._show_scene(snap)
+        self.panels.show(snap, now)
+        self.frames += 1
+        return True
+
+    def _show_scene(self, snap: LabSnapshot) -> None:
+        # While servoing, only motions one could see are sent (see AppSettings.scene_hz). Once
+        # the trial pauses or stops the exact state is shown.
+        exact = not snap.running
+        pose = np.asarray(snap.pose)
+        shown = self._shown.get("pose")
+        if shown is None or (exact and not np.array_equal(pose, shown)) or self._visible_motion(pose, shown):
+            self._shown["pose"] = pose
+            self.scene.show_stage(pose)
+        if snap.desired_version != self._shown.get("desired_version"):
+            self._shown["desired_version"] = snap.desired_version
+            if snap.desired_origin != "gizmo":  # a dragged gizmo already shows its pose
+                self.scene.show_target(np.asarray(snap.desired_pose))
+        traj = snap.trajectory_camera
+        key = (snap.trial_id, len(traj))
+        last = self._shown.get("trajectory")
+        if key != last and (exact or last is None or last[0] != snap.trial_id or len(traj) < 2
+                            or np.linalg.norm(traj[-1] - self._shown["trajectory_end"]) > self.visible_m):
+            self._shown["trajectory"] = key
+            self._shown["trajectory_end"] = traj[-1] if len(traj) else np.zeros(3)
+            self.scene.show_trajectory(traj)
+
+    def _visible_motion(self, pose: np.ndarray, shown: np.ndarray) -> bool:
+        d = np.abs(pose - shown)
+        return bool(np.any(d[:3] > self.visible_m) or np.any(d[3:] > self.visible_rad))
+
+
+@dataclass
+class App:
+    server: viser.ViserServer
+    lab: LabState
+    scene: LabScene
+    panels: LabPanels
+    presenter: Presenter
+
+    def close(self) -> None:
+        """Stop the presenter and the servo thread (the caller stops the server)."""
+        self.presenter.stop()
+        self.lab.close()
+
+    def __enter__(self) -> App:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) -> App:
+    """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner)."""
+    if settings.blas_threads is not None:
+        set_blas_threads(settings.blas_threads)
+    lab = LabState(settings.lab)
+    scene = LabScene(server, lab.statics, settings.style)
+    panels = LabPanels(server, lab, settings.layout)
+
+    async def gizmo_moved(event) -> None:
+        if event.phase != "end":
+            return
+        try:
+            lab.post(SetDesiredPose(tuple(float(v) for v in scene.target_pose()), origin="gizmo"))
+        except Exception as exc:
+            traceback.print_exc(file=sys.stderr)
+            notify(server, event.client, "Target not applied", f"{type(exc).__name__}: {exc}", "error")
+
+    scene.gizmo.on_update(gizmo_moved)
+    presenter = Presenter(lab, scene, panels, settings.frame_hz, settings.scene_hz)
+    lab.start()
+    presenter.start()
+    return App(server, lab, scene, panels, presenter)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = AppSettings()) -> None:
+    """Serve the lab until Ctrl-C (or SIGTERM), then shut everything down.
+
+    Binds the loopback interface unless told otherwise; ``--host 0.0.0.0`` shares the lab with
+    the network and says so.
+    """
+    if host in _ALL_INTERFACES:
+        print(f"hvslab: warning: serving on all network interfaces ({host or '0.0.0.0'}): anyone who can reach "
+              "this machine can open and drive the lab", file=sys.stderr, flush=True)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    app = None
+    stop = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        app = build_app(server, settings)
+        actual = server.get_port()
+        if port and actual != port:
+            print(f"hvslab: port {port} is busy; using {actual}", file=sys.stderr, flush=True)
+        shown = "127.0.0.1" if host in _ALL_INTERFACES else host
+        shown = f"[{shown}]" if ":" in shown else shown
+        print(f"hvslab web lab ready: http://{shown}:{actual}  (Ctrl-C to stop)", flush=True)
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if app is not None:
+            app.close()
+        server.stop()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        print("hvslab web lab stopped", flush=True)

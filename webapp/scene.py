@@ -1,0 +1,192 @@
+"""The 3D scene: hexapod base, legs and top plate, the textured die, the microscope and its
+frustum, the semi-transparent target ghost with its transform gizmo, and the die's trajectory.
+
+One unit system: metres, in the stage base frame F (z up, origin at the top-plate centre at
+home), exactly the core's frames. Poses come from the core's kinematics
+(``HexapodGeometry.platform_transform`` / ``platform_joints_world``); nothing is modelled here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+from numpy.typing import NDArray
+
+from core.geometry import angles_from_rotation
+from core.sample import die_mesh
+from webapp.lab import LabStatics
+
+Array = NDArray[np.float64]
+RGB = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class SceneStyle:
+    """Sizes (m) and colours of what the scene draws around the core's geometry."""
+
+    base_radius_m: float = 0.055
+    base_height_m: float = 0.006
+    plate_radius_m: float = 0.035
+    plate_thickness_m: float = 0.005
+    leg_thickness_m: float = 0.0022
+    joint_size_m: float = 0.004
+    objective_radius_m: float = 0.011
+    objective_length_m: float = 0.045
+    body_radius_m: float = 0.017
+    body_length_m: float = 0.04
+    gizmo_scale_m: float = 0.011
+    ghost_opacity: float = 0.35
+    trajectory_thickness_px: float = 3.0
+    base_color: RGB = (110, 116, 128)
+    leg_color: RGB = (196, 150, 60)
+    plate_color: RGB = (72, 78, 92)
+    microscope_color: RGB = (180, 186, 196)
+    frustum_color: RGB = (230, 90, 40)
+    ghost_color: RGB = (60, 150, 255)
+    trajectory_color: RGB = (220, 30, 120)
+    lean_lighting: bool = True
+    """Default lights without shadows or environment map (cheap on software WebGL)."""
+    floor_grid: bool = False
+    """A 1 cm grid under the hexapod: costs about a third of a frame with software WebGL."""
+    camera_position: tuple[float, float, float] = (0.125, -0.17, 0.095)
+    camera_look_at: tuple[float, float, float] = (0.0, 0.0, 0.045)
+
+
+def wxyz_from_matrix(R: Array) -> NDArray[np.float64]:
+    return vtf.SO3.from_matrix(np.asarray(R, float)).wxyz
+
+
+def die_transform(statics: LabStatics, q: Array) -> Array:
+    """T_FD: the die's top-face frame in F for stage pose q (m, rad)."""
+    return statics.geometry.platform_transform(np.asarray(q, float)) @ statics.T_PD
+
+
+def stage_pose_from_die(statics: LabStatics, T_FD: Array) -> Array:
+    """The stage pose q whose die top-face frame is T_FD (inverse of :func:`die_transform`).
+
+    T_FP = T_FD T_PD^-1 = Trans(c + t) R Trans(-c), so R gives the angles and t = p - c + R c.
+    """
+    T_FP = np.asarray(T_FD, float) @ np.linalg.inv(statics.T_PD)
+    R, p = T_FP[:3, :3], T_FP[:3, 3]
+    c = np.asarray(statics.geometry.pivot, float)
+    return np.concatenate([p - c + R @ c, angles_from_rotation(R)])
+
+
+def matrix_from_pose(position: Array, wxyz: Array) -> Array:
+    T = np.eye(4)
+    T[:3, :3] = vtf.SO3(np.asarray(wxyz, float)).as_matrix()
+    T[:3, 3] = np.asarray(position, float)
+    return T
+
+
+def frustum_scale(fov: float, aspect: float, depth_m: float) -> float:
+    """Scale for viser's frustum so it reaches ``depth_m`` (viser normalises its volume)."""
+    y = math.tan(fov / 2.0)
+    return depth_m * (y * aspect * y / 3.0) ** (1.0 / 3.0)
+
+
+class LabScene:
+    """Owns the scene nodes; ``show_*`` methods are called by the presenter thread only."""
+
+    def __init__(self, server: viser.ViserServer, statics: LabStatics, style: SceneStyle = SceneStyle()):
+        self.server, self.statics, self.style = server, statics, style
+        sc = server.scene
+        sc.set_up_direction("+z")
+        # Browsers without a GPU render with SwiftShader on the CPU the servo needs: no shadows,
+        # no image-based lighting (together they cost a core even when nothing moves).
+        sc.configure_default_lights(enabled=True, cast_shadow=False)
+        sc.configure_environment_map(None if style.lean_lighting else "warehouse")
+        if style.lean_lighting:
+            sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100),
+                                    intensity=1.6)
+        server.initial_camera.position = style.camera_position
+        server.initial_camera.look_at = style.camera_look_at
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        server.initial_camera.near = 0.002
+        server.initial_camera.far = 5.0
+        g = statics.geometry
+        base_z = float(np.min(g.base_joints[:, 2]))
+        if style.floor_grid:
+            sc.add_grid("/floor", 0.4, 0.4, plane="xy", cell_size=0.01, section_size=0.05,
+                        position=(0.0, 0.0, base_z - style.base_height_m), fade_distance=1.0)
+        sc.add_cylinder("/stage/base", radius=style.base_radius_m, height=style.base_height_m,
+                        color=style.base_color, position=(0.0, 0.0, base_z - style.base_height_m / 2))
+        sc.add_point_cloud("/stage/base_joints", points=np.asarray(g.base_joints, np.float32),
+                           colors=style.leg_color, point_size=style.joint_size_m, point_shape="circle")
+        self.legs = sc.add_line_segments("/stage/legs", points=self._leg_points(np.zeros(6)),
+                                         colors=style.leg_color, thickness=style.leg_thickness_m)
+        self.platform = sc.add_frame("/stage/platform", show_axes=False)
+        sc.add_cylinder("/stage/platform/plate", radius=style.plate_radius_m, height=style.plate_thickness_m,
+                        color=style.plate_color, position=(0.0, 0.0, -style.plate_thickness_m / 2))
+        sc.add_point_cloud("/stage/platform/joints", points=np.asarray(g.platform_joints, np.float32),
+                           colors=style.leg_color, point_size=style.joint_size_m, point_shape="circle")
+        sc.add_mesh_trimesh("/stage/platform/die", die_mesh(statics.die),
+                            position=tuple(statics.T_PD[:3, 3]), wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]))
+        self._add_microscope()
+        spec = statics.die.spec
+        T = die_transform(statics, np.zeros(6))
+        self.gizmo = sc.add_transform_controls(
+            "/target", scale=style.gizmo_scale_m, line_width=3.0, depth_test=False,
+            position=tuple(T[:3, 3]), wxyz=wxyz_from_matrix(T[:3, :3]))
+        sc.add_box("/target/ghost", color=style.ghost_color,
+                   dimensions=(spec.width_m, spec.height_m, spec.thickness_m),
+                   position=(0.0, 0.0, -spec.thickness_m / 2), opacity=style.ghost_opacity)
+        self.trajectory = sc.add_line_segments(
+            "/trajectory", points=np.zeros((1, 2, 3), np.float32), colors=style.trajectory_color,
+            thickness=style.trajectory_thickness_px, thickness_units="screen", visible=False)
+        self._shown_traj_len = -1
+
+    def _add_microscope(self) -> None:
+        s, st, sc = self.statics, self.style, self.server.scene
+        w, h = s.image_size
+        d = s.projection_distance_m
+        fov = 2.0 * math.atan(h * s.pixel_m / 2.0 / d)
+        aspect = w / h
+        cam = sc.add_frame("/microscope", show_axes=False, position=tuple(s.T_Fc[:3, 3]),
+                           wxyz=wxyz_from_matrix(s.T_Fc[:3, :3]))
+        del cam
+        # Camera frame: OpenCV convention (z along the optical axis, towards the die).
+        sc.add_camera_frustum("/microscope/frustum", fov=fov, aspect=aspect, scale=frustum_scale(fov, aspect, d),
+                              color=st.frustum_color, thickness=1.5, thickness_units="screen")
+        sc.add_cylinder("/microscope/objective", radius=st.objective_radius_m, height=st.objective_length_m,
+                        color=st.microscope_color, opacity=0.45, position=(0.0, 0.0, st.objective_length_m / 2))
+        sc.add_cylinder("/microscope/body", radius=st.body_radius_m, height=st.body_length_m,
+                        color=st.microscope_color, position=(0.0, 0.0, -st.body_length_m / 2))
+
+    def _leg_points(self, q: Array) -> NDArray[np.float32]:
+        g = self.statics.geometry
+        return np.stack([g.base_joints, g.platform_joints_world(q)], axis=1).astype(np.float32)
+
+    # -- updates (presenter thread) -----------------------------------------------------------
+    def show_stage(self, q: Array) -> None:
+        T = self.statics.geometry.platform_transform(np.asarray(q, float))
+        self.platform.position = T[:3, 3]
+        self.platform.wxyz = wxyz_from_matrix(T[:3, :3])
+        self.legs.points = self._leg_points(q)
+
+    def show_target(self, q: Array) -> None:
+        T = die_transform(self.statics, q)
+        self.gizmo.position = T[:3, 3]
+        self.gizmo.wxyz = wxyz_from_matrix(T[:3, :3])
+
+    def target_pose(self) -> Array:
+        """The stage pose the gizmo currently shows (m, rad)."""
+        return stage_pose_from_die(self.statics, matrix_from_pose(self.gizmo.position, self.gizmo.wxyz))
+
+    def show_trajectory(self, points_camera: Array) -> None:
+        """The die's path (Fig. 4d): camera-frame positions (N, 3), drawn in F."""
+        n = len(points_camera)
+        if n == self._shown_traj_len:
+            return
+        self._shown_traj_len = n
+        if n < 2:
+            self.trajectory.visible = False
+            return
+        T = self.statics.T_Fc
+        p = np.asarray(points_camera, float) @ T[:3, :3].T + T[:3, 3]
+        self.trajectory.points = np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+        self.trajectory.visible = True
