@@ -310,19 +310,22 @@ class GradientEnergyFeature:
         self.model = DefocusModel(desired, border, var)
         self.G_desired = gradient_energy(desired, border) - DERIVATIVE_NOISE_GAIN * var
 
+    def _mean_grey(self, image: NDArray) -> float:
+        return float(cv2.mean(crop(image, self.border))[0])
+
     def _noise_var(self, image: NDArray) -> float:
         if self.noise_variance is None:
             return 0.0
-        return float(self.noise_variance(float(crop(image, self.border).mean())))
+        return float(self.noise_variance(self._mean_grey(image)))
 
     def energy(self, image: NDArray) -> float:
-        """G per pixel of ``image`` less the expected noise contribution."""
-        img = np.asarray(image, np.float32)
-        var = self._noise_var(img)
-        if self.light_compensation:
-            scale = self._desired_mean / max(float(crop(img, self.border).mean()), 1e-6)
-            img, var = img * np.float32(scale), var * scale**2
-        return gradient_energy(img, self.border) - DERIVATIVE_NOISE_GAIN * var
+        """G per pixel of ``image`` less the expected noise contribution.
+
+        Light compensation scales the image by s = mean(I*)/mean(I), i.e. G by s^2.
+        """
+        var = self._noise_var(image)
+        scale = self._desired_mean / max(self._mean_grey(image), 1e-6) if self.light_compensation else 1.0
+        return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * var)
 
     def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
         """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below.
@@ -344,7 +347,7 @@ class GradientEnergyFeature:
         Two terms: the cross term 2 sum(grad I . grad n) / N and the fluctuation of the
         noise floor sum(|grad n|^2) / N, with an effective N/4 for the filter's correlation.
         """
-        var = self._noise_var(np.asarray(image, np.float32))
+        var = self._noise_var(image)
         n_eff = (image.shape[0] - 2 * self.border) * (image.shape[1] - 2 * self.border) / 4.0
         g = max(self.G_desired, 0.0)
         floor = DERIVATIVE_NOISE_GAIN * var
@@ -437,10 +440,16 @@ class FocusPeak:
         self._G.append(G)
         del self._z[: -self.window], self._G[: -self.window]
 
+    def _misfit(self, z: NDArray, G: NDArray, grid: NDArray) -> NDArray:
+        """Sum of squared residuals of the best peak height a for each candidate z0 in ``grid``."""
+        shape = np.interp(self.m * np.abs(z[None, :] - grid[:, None]), self._sig, self._ratio)
+        a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
+        return np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
+
     def estimate(self, noise_G: float) -> tuple[float, float] | None:
         """(z0, std) in metres, or None while the samples cannot place the peak.
 
-        z0 is found on a grid (0.01 µm steps) around the samples; the peak height a is solved in
+        z0 is found on a 0.2 µm grid around the samples, refined to 0.01 µm; the peak height a is solved in
         closed form for each z0. The std comes from the curvature of the fit residual, scaled by
         the larger of the sensor noise and the misfit.
         """
@@ -448,12 +457,12 @@ class FocusPeak:
             return None
         z, G = np.asarray(self._z), np.asarray(self._G)
         reach = self.sigma_max_px / self.m
-        grid = np.arange(z.min() - reach, z.max() + reach, 0.01e-6)
-        shape = np.interp(self.m * np.abs(z[None, :] - grid[:, None]), self._sig, self._ratio)
-        a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
-        sse = np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
+        coarse = np.arange(z.min() - reach, z.max() + reach, 0.2e-6)
+        i = int(np.argmin(self._misfit(z, G, coarse)))
+        grid = coarse[i] + np.arange(-0.3e-6, 0.3e-6 + 1e-12, 0.01e-6)
+        sse = self._misfit(z, G, grid)
         i = int(np.argmin(sse))
-        if i in (0, len(grid) - 1):
+        if i in (0, len(grid) - 1) or grid[i] <= coarse[0] or grid[i] >= coarse[-1]:
             return None
         h = grid[1] - grid[0]
         curv = (sse[i + 1] - 2 * sse[i] + sse[i - 1]) / h**2

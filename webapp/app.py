@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import viser
 
-from webapp.blas import set_blas_threads
+from threadpoolctl import threadpool_limits
 from webapp.lab import LabSettings, LabSnapshot, LabState, SetDesiredPose
 from webapp.panels import LabPanels, PanelLayout, notify
 from webapp.scene import LabScene, SceneStyle
@@ -34,7 +34,8 @@ class AppSettings:
     frame_hz: float = 30.0
     """Image and status refresh rate (images are JPEG; ~30 Hz is what a browser drains)."""
     blas_threads: int | None = 1
-    """OpenBLAS threads for the servo (see webapp.blas); None leaves numpy's default."""
+    """BLAS threads for the servo; None leaves numpy's default. With a browser on the same few
+    CPUs, one BLAS thread ran the servo 2-3x faster than two (threads pre-empt each other)."""
     scene_hz: float = 2.0
     """3D scene refresh rate while servoing. Every scene update makes each browser re-render the
     3D view for a quarter of a second; under software WebGL (no GPU) those frames take the CPU
@@ -146,7 +147,7 @@ class App:
 def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) -> App:
     """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner)."""
     if settings.blas_threads is not None:
-        set_blas_threads(settings.blas_threads)
+        threadpool_limits(limits=settings.blas_threads, user_api="blas")
     lab = LabState(settings.lab)
     scene = LabScene(server, lab.statics, settings.style)
     panels = LabPanels(server, lab, settings.layout)
