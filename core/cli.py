@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.arguments import finite_number, whole_number
+
 
 class UsageError(Exception):
     """A bad argument or an impossible request: reported as one line, exit code 2."""
@@ -46,24 +48,8 @@ def _light_step(text: str) -> tuple[int, float]:
     return step
 
 
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not np.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return v
+_nonneg = finite_number(0.0)
+_positive_int = whole_number(1)
 
 
 def build_parser() -> argparse.ArgumentParser:

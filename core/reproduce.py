@@ -38,6 +38,7 @@ from typing import Callable
 
 import numpy as np
 
+from core.arguments import whole_number
 from core.scenarios import offsets_from_um_deg, scenario_config, z_sweep
 from core.servo import DEG, UM, IterationRecord, ServoRunner, TrialConfig, build_microscope
 
@@ -547,16 +548,6 @@ FIGURES = ("fig3_gradient_vs_z.png", "fig4_hybrid_6dof.png", "fig5_error_images.
 # -- command line ---------------------------------------------------------------------------
 
 
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
-
-
 def cmd_reproduce(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress)
@@ -573,7 +564,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description="Run the paper's experiments (Sec. IV) on the simulator; write "
                                           "Figs. 3-8 as PNG, report.md and results.json into --out.")
     p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
-    p.add_argument("--seed", type=_seed, default=0, help="sensor-noise seed (same seed, same numbers)")
+    p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
     p.add_argument("--quick", action="store_true",
                    help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -582,14 +573,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m core.reproduce")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["reproduce", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.func(args)
-    except ValueError as exc:
-        print(f"hvslab: error: {exc}", file=sys.stderr)
-        return 2
+    """``python -m core.reproduce ...`` is ``hvslab reproduce ...``."""
+    from core.cli import main as hvslab
+
+    return hvslab(["reproduce", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from core.arguments import finite_number, whole_number
 from core.sample import DieSpec, procedural_die
 from core.servo import POSE_UNITS, ServoRunner, TrialConfig
 from core.stage import StageLimits, UnreachablePose
@@ -605,28 +606,6 @@ def _methods(text: str) -> tuple[str, ...]:
     return ms
 
 
-def _int_at_least(lo: int):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{text!r} must be >= {lo}")
-        return v
-    return parse
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return v
-
-
 def cmd_sweep(args: argparse.Namespace) -> int:
     boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
     specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
@@ -661,23 +640,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
                     "sweep.parts/ the moment it completes.")
     p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
-    p.add_argument("--n", type=_int_at_least(1), default=100, help="random starts per box (default 100)")
+    p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
     p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
                    help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
                         "(default: paper and doubled, clipped to the stage's travel)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
                                                           "(default: a LocalCluster on this machine)")
-    p.add_argument("--workers", type=_int_at_least(0), default=None,
+    p.add_argument("--workers", type=whole_number(0), default=None,
                    help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
     p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
     p.add_argument("--resume", action="store_true",
                    help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="sweep seed: the starts and noise seeds")
-    p.add_argument("--max-iter", type=_int_at_least(1), default=DEFAULT_MAX_ITERATIONS,
+    p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
+    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
-    p.add_argument("--success-um", type=_positive_float, default=SUCCESS_UM,
+    p.add_argument("--success-um", type=finite_number(0.0, strict=True), default=SUCCESS_UM,
                    help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
-    p.add_argument("--success-deg", type=_positive_float, default=SUCCESS_DEG,
+    p.add_argument("--success-deg", type=finite_number(0.0, strict=True), default=SUCCESS_DEG,
                    help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)
@@ -685,17 +664,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m core.sweep")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.func(args)
-    except ValueError as exc:
-        print(f"hvslab: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("hvslab: interrupted", file=sys.stderr)
-        return 130
+    """``python -m core.sweep ...`` is ``hvslab sweep ...``."""
+    from core.cli import main as hvslab
+
+    return hvslab(["sweep", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
