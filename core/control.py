@@ -71,7 +71,7 @@ def observable_axes(H: Array, noise_var: float, gate: Array) -> NDArray[np.bool_
     keep = np.ones(len(gate), bool)
     while keep.any():
         idx = np.flatnonzero(keep)
-        std = np.sqrt(np.maximum(np.diag(np.linalg.pinv(H[np.ix_(idx, idx)])) * noise_var, 0.0))
+        std = np.sqrt(np.maximum(np.diag(_inverse(H[np.ix_(idx, idx)])) * noise_var, 0.0))
         ratio = std / gate[idx]
         worst = int(np.argmax(ratio))
         if ratio[worst] <= 1.0:
@@ -141,8 +141,16 @@ class ControlOutput:
     """Noise-level standard deviation of ``remaining``: sqrt(noise_var diag(H^-1))."""
 
 
+def _inverse(H: Array) -> Array:
+    """H^-1 for the small normal matrices here; the pseudo-inverse if H is singular."""
+    try:
+        return np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(H)
+
+
 def _gauss_newton_estimate(H: Array, g: Array, noise_var: float) -> tuple[Array, Array]:
-    Hinv = np.linalg.pinv(H)
+    Hinv = _inverse(H)
     return Hinv @ g, np.sqrt(np.maximum(np.diag(Hinv) * noise_var, 0.0))
 
 

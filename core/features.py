@@ -134,6 +134,22 @@ class PhotometricFeature:
     def size(self) -> int:
         return self._desired_roi.size
 
+    def _gain(self, roi: NDArray) -> tuple[float, bool]:
+        """(light gain of the current feature pixels over the reference's, any pixel saturated?)
+
+        The gain is the ratio of mean grey levels over pixels that are not clipped at 255
+        (clipped pixels would bias it); 1 without light compensation.
+        """
+        saturated = float(cv2.minMaxLoc(roi)[1]) >= 255.0
+        if not self.light_compensation:
+            return 1.0, saturated
+        if not saturated:
+            return cv2.mean(roi)[0] / max(self._desired_mean, 1e-6), False
+        lit = (roi < 255).astype(np.uint8)
+        if not lit.any():
+            return 1.0, True
+        return cv2.mean(roi, lit)[0] / max(cv2.mean(crop(self.desired, self.border), lit)[0], 1e-6), True
+
     def compensated(self, image: NDArray) -> NDArray[np.float32]:
         """The current image as float, smoothed as the reference is, light-compensated when enabled."""
         img = np.asarray(image, np.float32)
@@ -141,14 +157,7 @@ class PhotometricFeature:
             img = gaussian_blur(img, self.smoothing_px)
         if not self.light_compensation:
             return img
-        roi = crop(img, self.border)
-        if float(roi.max()) < 255.0:
-            gain = cv2.mean(roi)[0] / max(self._desired_mean, 1e-6)
-        else:  # clipped pixels would bias the gain
-            lit = (roi < 255.0).astype(np.uint8)
-            if not lit.any():
-                return img
-            gain = cv2.mean(roi, lit)[0] / max(cv2.mean(crop(self.desired, self.border), lit)[0], 1e-6)
+        gain, _ = self._gain(crop(img, self.border))
         return img * np.float32(1.0 / max(gain, 1e-6))
 
     def error(self, image: NDArray) -> NDArray[np.float32]:
@@ -157,9 +166,17 @@ class PhotometricFeature:
         Pixels saturated in the current image (255) carry no photometric information and get
         e = 0, so a brighter light does not bias the pose through clipped highlights.
         """
-        e = np.ascontiguousarray(crop(self.compensated(image), self.border)).ravel() - self._desired_roi
-        if image.dtype == np.uint8:
-            e[crop(image, self.border).ravel() == 255] = 0.0
+        b = self.border
+        if self.smoothing_px > 0 or image.dtype != np.uint8:
+            e = np.ascontiguousarray(crop(self.compensated(image), b)).ravel() - self._desired_roi
+            saturated = image.dtype == np.uint8
+        else:  # one pass: e = I / gain - I* straight from the 8-bit pixels
+            roi = crop(image, b)
+            gain, saturated = self._gain(roi)
+            desired = self._desired_roi.reshape(roi.shape)
+            e = cv2.addWeighted(roi, 1.0 / max(gain, 1e-6), desired, -1.0, 0.0, dtype=cv2.CV_32F).ravel()
+        if saturated:
+            e[crop(image, b).ravel() == 255] = 0.0
         return e
 
     def interaction_matrix(self, image: NDArray | None = None) -> NDArray[np.float32]:
