@@ -106,3 +106,13 @@ def platform_transform(q: Array, pivot: Array) -> Array:
     R = rotation_from_angles(q[3:])
     c = np.asarray(pivot, dtype=float)
     return homogeneous(R, c + q[:3] - R @ c)
+
+
+def pose_from_platform_transform(T_FP: Array, pivot: Array) -> Array:
+    """Inverse of :func:`platform_transform`: the stage pose q (m, rad) of a top-plate pose.
+
+    T_FP = Trans(c + t) R Trans(-c), so the angles come from R and t = p - c + R c.
+    """
+    R, p = T_FP[:3, :3], T_FP[:3, 3]
+    c = np.asarray(pivot, dtype=float)
+    return np.concatenate([p - c + R @ c, angles_from_rotation(R)])

@@ -313,7 +313,7 @@ class ServoRunner:
             return rec
         if cfg.method == "hybrid" and cfg.defocus_aware:
             self._refine_scale(out.remaining)
-        if self._check_stop(out, meas, noise_G, eI):
+        if self._check_stop(out, eI):
             if self.converged and self._z_peak is not None:
                 self._settle_on_peak(q)
             return rec
@@ -363,7 +363,7 @@ class ServoRunner:
     def _pivot_in_camera(self, q: Array) -> Array:
         return (self.microscope.T_cF @ np.r_[np.asarray(self.stage.pivot, float) + q[:3], 1.0])[:3]
 
-    def _check_stop(self, out, meas, noise_G: float, eI: float) -> bool:
+    def _check_stop(self, out, eI: float) -> bool:
         """Converged when, over the last ``window`` iterations, the mean remaining-error estimate
         of every axis is within tolerance or within noise (std / sqrt(window))."""
         rule, k = self.config.stop, self.iteration

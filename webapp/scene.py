@@ -16,7 +16,7 @@ import viser
 import viser.transforms as vtf
 from numpy.typing import NDArray
 
-from core.geometry import angles_from_rotation
+from core.geometry import pose_from_platform_transform
 from core.sample import die_mesh
 from webapp.lab import LabStatics
 
@@ -66,14 +66,9 @@ def die_transform(statics: LabStatics, q: Array) -> Array:
 
 
 def stage_pose_from_die(statics: LabStatics, T_FD: Array) -> Array:
-    """The stage pose q whose die top-face frame is T_FD (inverse of :func:`die_transform`).
-
-    T_FP = T_FD T_PD^-1 = Trans(c + t) R Trans(-c), so R gives the angles and t = p - c + R c.
-    """
+    """The stage pose q whose die top-face frame is T_FD (inverse of :func:`die_transform`)."""
     T_FP = np.asarray(T_FD, float) @ np.linalg.inv(statics.T_PD)
-    R, p = T_FP[:3, :3], T_FP[:3, 3]
-    c = np.asarray(statics.geometry.pivot, float)
-    return np.concatenate([p - c + R @ c, angles_from_rotation(R)])
+    return pose_from_platform_transform(T_FP, statics.geometry.pivot)
 
 
 def matrix_from_pose(position: Array, wxyz: Array) -> Array:

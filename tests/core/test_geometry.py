@@ -157,3 +157,13 @@ def test_platform_transform_home_and_pure_rotation():
     np.testing.assert_allclose(platform_transform(np.zeros(6), c), np.eye(4), atol=1e-15)
     T = platform_transform(np.array([0, 0, 0, 0, 0, np.pi / 2]), c)
     np.testing.assert_allclose(T @ [1e-3, 0, 0.5e-3, 1], [0, 1e-3, 0.5e-3, 1], atol=1e-15)
+
+
+def test_pose_from_platform_transform_inverts_platform_transform():
+    from core.geometry import platform_transform, pose_from_platform_transform
+
+    rng = np.random.default_rng(3)
+    pivot = np.array([1e-3, -2e-3, 0.5e-3])
+    for _ in range(50):
+        q = np.concatenate([rng.uniform(-5e-3, 5e-3, 3), rng.uniform(-0.15, 0.15, 3)])
+        assert np.allclose(pose_from_platform_transform(platform_transform(q, pivot), pivot), q, atol=1e-12)
