@@ -128,6 +128,8 @@ class SimulatedMicroscope:
         focus_z = die.spec.thickness_m + o.focus_offset_m
         self.T_Fc = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, focus_z + o.projection_distance_m]))
         self.T_cF = invert(self.T_Fc)
+        self.focus_depth_m = o.projection_distance_m
+        """Z_focus: depth (m, along the optical axis) of the focal plane; the focus knob."""
         self.T_PD = homogeneous(np.eye(3), np.array([0.0, 0.0, die.spec.thickness_m]))
         u0, v0 = o.principal_point
         self.K = np.array([[o.px, 0.0, u0], [0.0, o.px, v0], [0.0, 0.0, 1.0]])
@@ -160,7 +162,12 @@ class SimulatedMicroscope:
     def defocus_sigma(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]:
         """Defocus blur sigma = m |Z - Z_focus| (eq. 15) in pixels at pixels ``uv``."""
         o = self.config.optics
-        return o.defocus_px_per_m * np.abs(self.depth(T_cD, uv) - o.projection_distance_m)
+        return o.defocus_px_per_m * np.abs(self.depth(T_cD, uv) - self.focus_depth_m)
+
+    def focus_at(self, q: NDArray[np.float64]) -> None:
+        """Turn the focus so the die's top-face centre is in focus at stage pose ``q``, as the
+        paper does before recording the desired image (Sec. IV-B)."""
+        self.focus_depth_m = float(self.die_in_camera(q)[2, 3])
 
     def die_covers_view(self, q: NDArray[np.float64]) -> bool:
         """True when every image corner sees the die's top face."""

@@ -193,6 +193,7 @@ class ServoRunner:
         here = self.stage.pose()
         self.stage.move_to(pose)
         self.desired_pose = self.stage.pose()
+        self.microscope.focus_at(self.desired_pose)
         frames = [self.microscope.render(self.desired_pose).astype(np.float32) for _ in range(self.config.desired_frames)]
         self.desired_image = np.mean(frames, axis=0).astype(np.float32)
         self._build_features()
@@ -207,8 +208,11 @@ class ServoRunner:
         m, cfg = self.microscope, self.config
         o = m.config.optics
         u0, v0 = o.principal_point
-        self.intrinsics = Intrinsics(o.px, o.px, u0, v0, o.projection_distance_m)
-        self._view_centre = np.array([0.0, 0.0, o.projection_distance_m])
+        # Eq. 8's constant Z and the control twist's reference point: the desired die depth,
+        # which the focus was set to.
+        depth = self.microscope.focus_depth_m
+        self.intrinsics = Intrinsics(o.px, o.px, u0, v0, depth)
+        self._view_centre = np.array([0.0, 0.0, depth])
         self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
                                               light_compensation=cfg.light_compensation)
         self.gradient = GradientEnergyFeature(self.desired_image, o.defocus_px_per_m,

@@ -213,3 +213,22 @@ def test_trial_config_start_is_desired_plus_offset():
     assert scenario_config("paper-light").light_steps == ((8, 1.5),)
     with pytest.raises(ValueError):
         scenario_config("nope")
+
+
+def test_hybrid_converges_to_an_off_home_target_from_the_wrong_focus_side_prior():
+    """Target 1.5 mm up (the focus is set there, as in the paper), start 1 mm below it: the
+    start is below focus although the stage is above its mid-travel, so the side prior is
+    wrong and the focus-side tracker must flip it."""
+    from core.scenarios import offsets_from_um_deg, scenario_config
+    from core.servo import ServoRunner
+
+    runner = ServoRunner(scenario_config("paper-compare", desired=offsets_from_um_deg((0, 0, 1500, 0, 0, 0)),
+                                         start_offset=offsets_from_um_deg((0, 0, -1000, 0, 0, 2))))
+    assert runner.focus_side.side == 1.0  # the prior: stage z >= 0 means above focus
+    list(runner.run())
+    summary = runner.summary()
+    assert summary["converged"], summary["stop_reason"]
+    assert runner.focus_side.flips >= 1
+    err = summary["final_error"]
+    assert abs(err["z_um"]) < 0.5 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+    assert abs(err["rz_deg"]) < 0.003
