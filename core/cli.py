@@ -48,6 +48,14 @@ def _light_step(text: str) -> tuple[int, float]:
     return step
 
 
+def _records_path(text: str) -> Path:
+    """Where per-iteration records go: a .csv or .parquet path (checked before any trial runs)."""
+    path = Path(text)
+    if path.suffix.lower() not in (".csv", ".parquet"):
+        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .csv or .parquet")
+    return path
+
+
 _nonneg = finite_number(0.0)
 _positive_int = whole_number(1)
 
@@ -71,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
-    t.add_argument("--out", type=Path, help="per-iteration records: .csv or .parquet")
+    t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
 
     s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
     s.add_argument("--noise", type=_nonneg, default=1.0)
@@ -119,18 +127,18 @@ def trial_config(args: argparse.Namespace):
 def write_records(path: Path, runner) -> None:
     from core.servo import IterationRecord
 
+    try:
+        path = _records_path(str(path))
+    except argparse.ArgumentTypeError as exc:
+        raise UsageError(str(exc)) from None
     rows = [r.row() for r in runner.records]
     if path.suffix.lower() == ".parquet":
-        try:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-        except ImportError:
-            raise UsageError("writing .parquet needs pyarrow: pip install pyarrow") from None
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
         cols = list(zip(*rows)) if rows else [[] for _ in IterationRecord.FIELDS]
         pq.write_table(pa.table({k: list(c) for k, c in zip(IterationRecord.FIELDS, cols)}), path)
         return
-    if path.suffix.lower() != ".csv":
-        raise UsageError(f"--out must end in .csv or .parquet, not {path.name!r}")
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(IterationRecord.FIELDS)
@@ -140,8 +148,6 @@ def write_records(path: Path, runner) -> None:
 def cmd_trial(args) -> int:
     from core.servo import ServoRunner
 
-    if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
-        raise UsageError(f"--out must end in .csv or .parquet, not {args.out.name!r}")
     runner = ServoRunner(trial_config(args))
     for rec in runner.run():
         if not args.json:

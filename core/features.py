@@ -247,10 +247,6 @@ class DefocusModel:
         self._sigma_table = sig
         self._ratio_table = np.array([self.G(s) for s in sig]) / self.G0
 
-    def curvature(self) -> float:
-        """c in G(sigma) ~ G(0) - c sigma^2 near focus (per pixel, grey^2 px^-2 per px^2)."""
-        return float(self._power @ self._w2)
-
     def G(self, sigma_px: float) -> float:
         """Model G per pixel at blur ``sigma_px`` (eqs. 13, 17)."""
         return float(self._power @ np.exp(-(sigma_px**2) * self._w2))

@@ -14,7 +14,7 @@ the die point that pixel sees, so a tilted die blurs unevenly; an in-focus optic
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
@@ -123,7 +123,7 @@ class SimulatedMicroscope:
         # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
         self._texture_from_die = np.array([[1 / px, 0.0, cols / 2 - 0.5], [0.0, -1 / py, rows / 2 - 0.5], [0.0, 0.0, 1.0]])
         self._bank = _noise_bank(config.seed)
-        self._rng = np.random.Generator(np.random.PCG64(config.seed))
+        self.reseed(config.seed)
         # Camera pose in F: above the focal plane, optical axis down.
         focus_z = die.spec.thickness_m + o.focus_offset_m
         self.T_Fc = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, focus_z + o.projection_distance_m]))
@@ -248,9 +248,9 @@ class SimulatedMicroscope:
         temporal = self.noise_scale**2 * (np.maximum(grey, 0) * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2)
         return np.sqrt(temporal + 1.0 / 12.0)
 
-    def with_optics(self, **changes) -> "SimulatedMicroscope":
-        cfg = replace(self.config, optics=replace(self.config.optics, **changes))
-        return SimulatedMicroscope(self.die, cfg, self.pivot_m)
+    def reseed(self, seed: int) -> None:
+        """Restart the per-frame noise draws (which part of the noise bank, which sign) from ``seed``."""
+        self._rng = np.random.Generator(np.random.PCG64(seed))
 
 
 class StageCamera:

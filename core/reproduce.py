@@ -234,38 +234,42 @@ def _figure(w: float, h: float):
     return Figure(figsize=(w, h), dpi=110, layout="constrained")
 
 
-def _plot_velocities(ax, t: TrialResult, light_iteration: int | None = None) -> None:
-    it, v = t.iterations, t.velocities
+def _plot_six(ax, it, values, labels: tuple[str, str], units: tuple[str, str], scale: float = 1.0):
+    """Translations (solid, left axis, times ``scale``) and rotations (dashed, right axis, returned).
+
+    A non-empty rotation prefix replaces the axis name's "r" (velocities: "ωx"; errors: "rx").
+    """
     for j in range(3):
-        ax.plot(it, v[:, j] * 1e3, color=AXIS_COLOURS[j], label=f"v{AXES[j]} (mm/s)")
+        ax.plot(it, values[:, j] * scale, color=AXIS_COLOURS[j], label=f"{labels[0]}{AXES[j]} ({units[0]})")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("translation velocity (mm/s)")
     ax2 = ax.twinx()
     for j in range(3, 6):
-        ax2.plot(it, v[:, j], color=AXIS_COLOURS[j], ls="--", label=f"ω{AXES[j][1]} (rad/s)")
+        name = AXES[j][1] if labels[1] else AXES[j]
+        ax2.plot(it, values[:, j], color=AXIS_COLOURS[j], ls="--", label=f"{labels[1]}{name} ({units[1]})")
+    return ax2
+
+
+def _legend(ax, ax2) -> None:
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, ncol=2, loc="upper right")
+    ax.grid(alpha=0.3)
+
+
+def _plot_velocities(ax, t: TrialResult, light_iteration: int | None = None) -> None:
+    ax2 = _plot_six(ax, t.iterations, t.velocities, ("v", "ω"), ("mm/s", "rad/s"), scale=1e3)
+    ax.set_ylabel("translation velocity (mm/s)")
     ax2.set_ylabel("angular velocity (rad/s)")
     if light_iteration is not None:
         ax.axvline(light_iteration, color="k", lw=0.8, ls=":", label=f"light change (it. {light_iteration})")
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, ncol=2, loc="upper right")
-    ax.grid(alpha=0.3)
+    _legend(ax, ax2)
 
 
 def _plot_errors(ax, t: TrialResult) -> None:
-    it, e = t.iterations, t.errors
-    for j in range(3):
-        ax.plot(it, e[:, j], color=AXIS_COLOURS[j], label=f"{AXES[j]} (µm)")
-    ax.set_xlabel("iteration")
+    ax2 = _plot_six(ax, t.iterations, t.errors, ("", ""), ("µm", "°"))
     ax.set_ylabel("translation error (µm)")
-    ax2 = ax.twinx()
-    for j in range(3, 6):
-        ax2.plot(it, e[:, j], color=AXIS_COLOURS[j], ls="--", label=f"{AXES[j]} (°)")
     ax2.set_ylabel("rotation error (°)")
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, ncol=2, loc="upper right")
-    ax.grid(alpha=0.3)
+    _legend(ax, ax2)
 
 
 def _status(t: TrialResult) -> str:

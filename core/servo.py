@@ -160,7 +160,7 @@ class ServoRunner:
         m = self.microscope
         m.noise_scale = config.noise
         m.light_level = config.light_level
-        m._rng = np.random.Generator(np.random.PCG64(config.seed))
+        m.reseed(config.seed)
         self.gains = config.gains
         self.iteration = 0
         self.last_image: NDArray[np.uint8] | None = None
@@ -181,7 +181,6 @@ class ServoRunner:
         self._z_std = 0.0
         self._z_peak: float | None = None
         self._smoothing_px, self._settled = float(config.initial_smoothing_px), 0
-        self._light_reference = config.light_level
         self.trajectory: list[Array] = []
 
     def set_desired(self, pose: Array, move_back: bool = True) -> None:
@@ -305,7 +304,6 @@ class ServoRunner:
             self.focus_peak.add(q[2], meas.G, meas.sigma_px)
         t3 = time.perf_counter()
         self.last_image = image
-        self.last_measurement = meas
         rec = IterationRecord(k, tuple(out.q_dot), tuple(self.pose_error()), eI, abs(meas.e_G), meas.G,
                               meas.sigma_px, self.focus_side.side, self.microscope.light_level,
                               (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, tuple(q))

@@ -182,12 +182,6 @@ def test_spatial_reference_derivative_matches_its_own_finite_differences(smooth_
     assert spatial_dG_dsigma(smooth_random, sigma)[1] == pytest.approx(fd, rel=1e-4)  # measured 1.3e-6
 
 
-def test_curvature_near_focus(model):
-    """G(sigma) ~ G(0) - c sigma^2 for small sigma."""
-    h = 1e-3
-    assert model.curvature() == pytest.approx((model.G0 - model.G(h)) / h**2, rel=1e-3)
-
-
 def test_model_G0_is_the_measured_energy(smooth_random, model):
     assert model.G(0.0) == model.G0
     assert model.G0 == pytest.approx(gradient_energy(smooth_random), rel=1e-2)  # measured 0.32 %

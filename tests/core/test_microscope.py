@@ -214,3 +214,20 @@ def test_gaussian_blur_identity_below_threshold():
     out = gaussian_blur(img, 0.5)
     assert out.shape == img.shape and out.dtype == np.float32
     assert out.mean() == pytest.approx(img.mean(), rel=1e-3)
+
+
+def test_stage_camera_follows_the_stage_pose():
+    """StageCamera is the Camera protocol over the simulator: its image is the render at the stage's pose."""
+    from core.microscope import StageCamera
+    from core.sample import procedural_die
+    from core.stage import SimulatedHexapod
+    from tests.conftest import small_microscope
+
+    microscope = small_microscope(procedural_die())
+    stage = SimulatedHexapod()
+    stage.move_to(np.array([20e-6, 0.0, 10e-6, 0.0, 0.0, 0.0]))
+    camera = StageCamera(microscope, stage)
+    assert (camera.width, camera.height) == (microscope.width, microscope.height)
+    grabbed = camera.grab()
+    assert np.array_equal(grabbed, microscope.render(stage.pose()))
+    assert not np.array_equal(grabbed, microscope.render(np.zeros(6)))
