@@ -78,12 +78,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mu", type=_nonneg, default=None, help="LM damping of eq. 5")
     t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
+    t.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=None, metavar="PX_PER_MM",
+                   help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field")
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
 
     s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
     s.add_argument("--noise", type=_nonneg, default=1.0)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=40.0, metavar="PX_PER_MM")
     s.add_argument("--json", action="store_true")
 
     b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial")
@@ -118,6 +121,8 @@ def trial_config(args: argparse.Namespace):
         overrides["interaction"] = args.interaction
     if args.no_light_compensation:
         overrides["light_compensation"] = False
+    if args.defocus_gain is not None:
+        overrides["defocus_px_per_m"] = args.defocus_gain * 1e3
     gains = {k: getattr(args, k) for k in ("lam", "lam_z", "mu") if getattr(args, k) is not None}
     if gains:
         overrides["gains"] = replace(Gains(), **gains)
@@ -169,7 +174,8 @@ def cmd_sweep_z(args) -> int:
     from core.scenarios import z_sweep
     from core.servo import TrialConfig, build_microscope
 
-    zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed)))
+    zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed,
+                                                 defocus_px_per_m=args.defocus_gain * 1e3)))
     if args.json:
         print(json.dumps({"z_um": [round(z * 1e6, 3) for z in zs], "G_per_pixel": [float(g) for g in G]}))
     else:

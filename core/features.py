@@ -426,12 +426,16 @@ class FocusPeak:
     sensor noise and, since it seeks the peak rather than G = G*, a light change that shifts G
     does not bias it. The fit needs samples on both sides of the peak, so while it drives z
     the loop adds a small alternating z dither (:attr:`dither_m`), as a focus wobble does.
+    The dither is set in blur pixels (``dither_px``, sigma = m dZ by eq. 15), so it spans the
+    same part of the G peak whatever the microscope's depth of field.
     """
 
     def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 20,
-                 sigma_max_px: float = 0.4, dither_m: float = 0.4e-6):
+                 sigma_max_px: float = 0.4, dither_px: float = 0.016):
         self.model, self.m = model, m_px_per_m
-        self.window, self.sigma_max_px, self.dither_m = window, sigma_max_px, dither_m
+        self.window, self.sigma_max_px = window, sigma_max_px
+        self.dither_m = dither_px / m_px_per_m
+        """Half amplitude of the z dither (m): 0.4 µm at m = 40 px/mm."""
         self._z: list[float] = []
         self._G: list[float] = []
         sig = np.linspace(0.0, 2.0 * sigma_max_px, 401)
@@ -462,7 +466,8 @@ class FocusPeak:
     def estimate(self, noise_G: float) -> tuple[float, float] | None:
         """(z0, std) in metres, or None while the samples cannot place the peak.
 
-        z0 is found on a 0.2 µm grid around the samples, refined to 0.01 µm; the peak height a is solved in
+        z0 is found on a grid of 0.008 px of blur around the samples (0.2 µm at m = 40 px/mm),
+        refined to a twentieth of that; the peak height a is solved in
         closed form for each z0. The std comes from the curvature of the fit residual, scaled by
         the larger of the sensor noise and the misfit.
         """
@@ -470,9 +475,10 @@ class FocusPeak:
             return None
         z, G = np.asarray(self._z), np.asarray(self._G)
         reach = self.sigma_max_px / self.m
-        coarse = np.arange(z.min() - reach, z.max() + reach, 0.2e-6)
+        step = 0.008 / self.m
+        coarse = np.arange(z.min() - reach, z.max() + reach, step)
         i = int(np.argmin(self._misfit(z, G, coarse)))
-        grid = coarse[i] + np.arange(-0.3e-6, 0.3e-6 + 1e-12, 0.01e-6)
+        grid = coarse[i] + step * np.arange(-1.5, 1.5 + 1e-9, 0.05)
         sse = self._misfit(z, G, grid)
         i = int(np.argmin(sse))
         if i in (0, len(grid) - 1) or grid[i] <= coarse[0] or grid[i] >= coarse[-1]:

@@ -42,10 +42,12 @@ class StopRule:
     window: int = 8
     """Iterations over which the remaining-error estimates are averaged."""
     min_iterations: int = 10
-    peak_std_m: float = 2e-6
-    """The focus-peak fit drives z once its std is below this (m)."""
-    peak_converged_std_m: float = 0.1e-6
-    """z counts as converged only when the focus-peak fit is this sure of the peak (m)."""
+    peak_std_px: float = 0.08
+    """The focus-peak fit drives z once its std, as blur (m x std, eq. 15), is below this (px):
+    2 µm at m = 40 px/mm. Blur units keep the rule right for any depth of field."""
+    peak_converged_std_px: float = 0.004
+    """z counts as converged only when the focus-peak fit is this sure of the peak (px of blur;
+    0.1 µm at m = 40 px/mm)."""
     divergence_ratio: float = 3.0
     divergence_window: int = 20
 
@@ -71,6 +73,8 @@ class TrialConfig:
     """Hybrid with ``defocus_aware``: extra blur of both images at the start, halved as the
     alignment settles (coarse-to-fine), so a sharp start far off still converges."""
     desired_frames: int = 8
+    defocus_px_per_m: float = Optics.defocus_px_per_m
+    """m of eq. 15 for the simulated microscope: the depth of field (blur px per metre of defocus)."""
     width_px: int = 659
     height_px: int = 494
     stop: StopRule = field(default_factory=StopRule)
@@ -92,6 +96,8 @@ class TrialConfig:
                 raise ValueError(f"light step {it}:{level} needs an iteration >= 0 and a level > 0")
         if self.max_iterations < 1:
             raise ValueError("max iterations must be >= 1")
+        if not (math.isfinite(self.defocus_px_per_m) and self.defocus_px_per_m > 0):
+            raise ValueError("defocus gain m must be a finite number > 0")
         if self.width_px < 64 or self.height_px < 64:
             raise ValueError("image size must be at least 64x64")
 
@@ -132,7 +138,8 @@ class IterationRecord:
 
 def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
     die = die if die is not None else procedural_die()
-    optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px)
+    optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px,
+                     defocus_px_per_m=config.defocus_px_per_m)
     mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
                           light_level=config.light_level, seed=config.seed)
     return SimulatedMicroscope(die, mc)
@@ -158,6 +165,8 @@ class ServoRunner:
                 raise UnreachablePose(pose, f"{what} pose is outside the stage's reach: {why}")
         self.config = config
         m = self.microscope
+        if m.config.optics.defocus_px_per_m != config.defocus_px_per_m:
+            m.config = replace(m.config, optics=replace(m.config.optics, defocus_px_per_m=config.defocus_px_per_m))
         m.noise_scale = config.noise
         m.light_level = config.light_level
         m.reseed(config.seed)
@@ -286,7 +295,7 @@ class ServoRunner:
         if isinstance(self.law, HybridLaw):
             peak = self.focus_peak.estimate(noise_G)
             self._z_peak = None
-            if peak is not None and peak[1] < self.config.stop.peak_std_m:
+            if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]
                 dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
                 z_offset, self._z_std = q[2] - peak[0] - dither, peak[1]
@@ -378,7 +387,8 @@ class ServoRunner:
         if isinstance(self.law, HybridLaw):
             # z is done only once the focus-peak fit is full and the stage sits on its peak.
             q_z = self.stage.pose()[2]
-            within[2] = (self._z_peak is not None and self.focus_peak.full and self._z_std <= rule.peak_converged_std_m
+            within[2] = (self._z_peak is not None and self.focus_peak.full
+                         and self._z_std * self.gradient.m <= rule.peak_converged_std_px
                          and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)
         if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
             self._stop("converged: remaining error within tolerance or noise on every axis", converged=True)

@@ -201,6 +201,8 @@ def test_unreachable_start_is_refused():
     dict(max_iterations=0),
     dict(width_px=32),
     dict(height_px=10),
+    dict(defocus_px_per_m=0.0),
+    dict(defocus_px_per_m=math.nan),
 ], ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
 def test_trial_config_validation(kwargs):
     with pytest.raises(ValueError):
@@ -232,3 +234,18 @@ def test_hybrid_converges_to_an_off_home_target_from_the_wrong_focus_side_prior(
     err = summary["final_error"]
     assert abs(err["z_um"]) < 0.5 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
     assert abs(err["rz_deg"]) < 0.003
+
+
+def test_hybrid_converges_with_a_deeper_depth_of_field():
+    """m = 20 px/mm (twice the depth of field of the default): the focus-peak dither and the
+    z stop rule are set in blur pixels, so the hybrid still converges, with a z error that
+    grows as 1/m but stays within the paper's 0.17 µm x 2."""
+    runner = ServoRunner(scenario_config("paper-compare", defocus_px_per_m=20e3))
+    assert runner.microscope.config.optics.defocus_px_per_m == 20e3
+    assert runner.focus_peak.dither_m == pytest.approx(0.8e-6)
+    list(runner.run())
+    summary = runner.summary()
+    assert summary["converged"], summary["stop_reason"]
+    err = summary["final_error"]
+    assert abs(err["z_um"]) < 0.34 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+    assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
