@@ -50,6 +50,17 @@ class StopRule:
     0.1 µm at m = 40 px/mm)."""
     divergence_ratio: float = 3.0
     divergence_window: int = 20
+    refine_iterations: int = 24
+    """Once the tests above first pass, keep servoing this many iterations at ``refine_gain``
+    before declaring convergence (0 = stop at once)."""
+    refine_gain: float = 0.125
+    """Factor on lam while refining. At lam dt = 0.8 each step passes 80 % of one frame's noise
+    to the pose; at 0.1 the pose averages ~20 frames. The focus-peak fit keeps the phase's
+    samples too, so z is averaged alike."""
+
+    def __post_init__(self) -> None:
+        if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
+            raise ValueError("refine_iterations must be >= 0 and refine_gain in (0, 1]")
 
 
 @dataclass(frozen=True)
@@ -182,6 +193,8 @@ class ServoRunner:
         self._best_eI = math.inf
         self._diverging_streak = 0
         self._prev_pred_dG = 0.0
+        self.refining_since: int | None = None
+        """Iteration at which the refinement phase began (None before; see StopRule)."""
         self.stage.move_to(np.asarray(config.desired, float))
         self.set_desired(np.asarray(config.desired, float), move_back=False)
         self.stage.move_to(config.start)
@@ -211,6 +224,7 @@ class ServoRunner:
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m)
         self._remaining, self._remaining_std = [], []
         self.converged = False
+        self.refining_since = None  # the new law and focus-peak fit start unrefined
 
     def _build_features(self) -> None:
         m, cfg = self.microscope, self.config
@@ -235,7 +249,17 @@ class ServoRunner:
 
     def set_gains(self, gains: Gains) -> None:
         self.gains = gains
-        self.law.gains = gains
+        self.law.gains = self._law_gains()
+
+    def _law_gains(self) -> Gains:
+        if self.refining_since is None:
+            return self.gains
+        return replace(self.gains, lam=self.gains.lam * self.config.stop.refine_gain)
+
+    def _begin_refinement(self) -> None:
+        self.refining_since = self.iteration
+        self.law.gains = self._law_gains()
+        self.focus_peak.window += self.config.stop.refine_iterations
 
     def set_light(self, level: float) -> None:
         if not (math.isfinite(level) and level > 0):
@@ -391,8 +415,13 @@ class ServoRunner:
                          and self._z_std * self.gradient.m <= rule.peak_converged_std_px
                          and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)
         if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
-            self._stop("converged: remaining error within tolerance or noise on every axis", converged=True)
-            return True
+            if self.refining_since is None and rule.refine_iterations > 0:
+                self._begin_refinement()
+            elif self.refining_since is None or k - self.refining_since >= rule.refine_iterations:
+                refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
+                self._stop(f"converged: remaining error within tolerance or noise on every axis{refined}",
+                           converged=True)
+                return True
         if self.photometric.reference_version != self._eI_reference:
             self._eI_reference, self._best_eI, self._diverging_streak = self.photometric.reference_version, math.inf, 0
         self._best_eI = min(self._best_eI, eI)

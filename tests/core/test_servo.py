@@ -209,6 +209,14 @@ def test_trial_config_validation(kwargs):
         TrialConfig(**kwargs)
 
 
+@pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5)])
+def test_stop_rule_validation(kwargs):
+    from core.servo import StopRule
+
+    with pytest.raises(ValueError):
+        StopRule(**kwargs)
+
+
 def test_trial_config_start_is_desired_plus_offset():
     cfg = TrialConfig(desired=(1e-3, 0, 0, 0, 0, 0), start_offset=(1e-6, 2e-6, 3e-6, 0, 0, 0.01))
     np.testing.assert_allclose(cfg.start, [1.001e-3, 2e-6, 3e-6, 0, 0, 0.01])
@@ -249,3 +257,32 @@ def test_hybrid_converges_with_a_deeper_depth_of_field():
     err = summary["final_error"]
     assert abs(err["z_um"]) < 0.34 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
+
+
+def _rotation_error_deg(config) -> tuple[float, ServoRunner]:
+    runner = ServoRunner(config)
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    return math.hypot(err["rx_deg"], err["ry_deg"]), runner
+
+
+def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
+    """After the stop rule first passes, the runner servos ``refine_iterations`` more at
+    ``refine_gain`` x lam; over three noise seeds that leaves a smaller tilt error than
+    stopping at once."""
+    from dataclasses import replace
+
+    refined, unrefined = [], []
+    for seed in range(3):
+        cfg = scenario_config("paper-6dof", seed=seed)
+        e, runner = _rotation_error_deg(cfg)
+        assert runner.refining_since is not None
+        assert runner.iteration - runner.refining_since >= cfg.stop.refine_iterations
+        assert runner.law.gains.lam == pytest.approx(cfg.gains.lam * cfg.stop.refine_gain)
+        refined.append(e)
+        e0, runner0 = _rotation_error_deg(replace(cfg, stop=replace(cfg.stop, refine_iterations=0)))
+        assert runner0.refining_since is None and runner0.law.gains.lam == cfg.gains.lam
+        assert runner0.iteration < runner.iteration
+        unrefined.append(e0)
+    assert np.mean(refined) < 0.5 * np.mean(unrefined), (refined, unrefined)
