@@ -13,6 +13,17 @@ def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.flo
     Below 0.7 px a 3-tap kernel of exactly that variance is used; large sigmas are blurred
     on an area-downsampled image and upsampled bilinearly (the result is band-limited).
     """
+    return _gaussian_blur(image, sigma_px, {})
+
+
+def gaussian_blurs(image: NDArray[np.float32], sigmas_px: list[float]) -> list[NDArray[np.float32]]:
+    """:func:`gaussian_blur` of ``image`` at each sigma; sigmas on one pyramid level share its downsampling."""
+    downsampled: dict[int, NDArray[np.float32]] = {}
+    return [_gaussian_blur(image, s, downsampled) for s in sigmas_px]
+
+
+def _gaussian_blur(image: NDArray[np.float32], sigma_px: float,
+                   downsampled: dict[int, NDArray[np.float32]]) -> NDArray[np.float32]:
     if sigma_px <= 1e-4:
         return image
     if sigma_px < 0.7:
@@ -23,8 +34,9 @@ def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.flo
         return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
     f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
     h, w = image.shape
-    small = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    if f not in downsampled:
+        downsampled[f] = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
     # Area downsampling adds (f^2 - 1)/12 and bilinear upsampling (2 f^2 + 1)/12 px^2 of variance.
     s_small = np.sqrt((sigma_px / f) ** 2 - 0.25)
-    small = cv2.GaussianBlur(small, (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
+    small = cv2.GaussianBlur(downsampled[f], (0, 0), s_small, borderType=cv2.BORDER_REFLECT)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)

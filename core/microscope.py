@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.defocus import gaussian_blur
+from core.defocus import gaussian_blur, gaussian_blurs
 from core.geometry import homogeneous, invert, platform_transform
 from core.sample import Die
 
@@ -197,22 +197,26 @@ class SimulatedMicroscope:
         lo, hi = float(s_grid.min()), float(s_grid.max())
         if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
             return gaussian_blur(sharp, 0.5 * (lo + hi))
-        var_map = cv2.resize(
-            s_grid.reshape(13, 17).astype(np.float32) ** 2,
-            (self.width, self.height), interpolation=cv2.INTER_LINEAR,
-        )
+        var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
         if hi < 0.7:
             # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
             lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-            return cv2.scaleAdd(cv2.multiply(var_map, lap), 0.5, sharp)
+            cv2.accumulateProduct(self._pixel_map(0.5 * var_grid), lap, sharp)
+            return sharp
+        var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
-        stack = [gaussian_blur(sharp, s) for s in levels]
+        stack = gaussian_blurs(sharp, levels)
         out = stack[0].copy()
+        w, step = np.empty_like(out), np.empty_like(out)
         for k in range(1, len(levels)):
             v0, v1 = levels[k - 1] ** 2, levels[k] ** 2
-            w = np.clip((var_map - v0) / (v1 - v0), 0.0, 1.0)
-            out += w * (stack[k] - stack[k - 1])
+            np.clip(np.divide(np.subtract(var_map, v0, out=w), v1 - v0, out=w), 0.0, 1.0, out=w)
+            cv2.accumulateProduct(w, np.subtract(stack[k], stack[k - 1], out=step), out)
         return out
+
+    def _pixel_map(self, grid: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Bilinear upsampling of a 13 x 17 grid of per-pixel values to the full frame."""
+        return cv2.resize(grid, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
     @staticmethod
     def _sigma_levels(lo: float, hi: float) -> list[float]:
@@ -225,18 +229,20 @@ class SimulatedMicroscope:
     def expose(self, albedo: NDArray[np.float32]) -> NDArray[np.uint8]:
         """Light, shot + read noise and 8-bit quantisation of a reflectance image."""
         sensor = self.config.sensor
-        electrons = albedo * np.float32(self.light_level * sensor.exposure_fill * sensor.full_well_e)
-        if self.ambient:
-            electrons += np.float32(self.ambient * sensor.full_well_e)
+        gain = self.light_level * sensor.exposure_fill * sensor.full_well_e
+        ambient_e = self.ambient * sensor.full_well_e
+        grey = float(sensor.grey_per_e)
         if self.noise_scale > 0:
-            n = electrons.size
+            n = albedo.size
             start = int(self._rng.integers(0, NOISE_BANK_SIZE - n))
-            sign = np.float32(1.0 if self._rng.random() < 0.5 else -1.0)
-            std = cv2.sqrt(cv2.add(electrons, float(sensor.read_noise_e**2)))
-            scale = float(self.noise_scale * sign)
-            electrons = cv2.scaleAdd(cv2.multiply(std, self._bank[start : start + n].reshape(electrons.shape)), scale, electrons)
-        # Scale to grey levels, round and saturate to 8 bits in one pass.
-        return cv2.multiply(electrons, float(sensor.grey_per_e), dtype=cv2.CV_8U)
+            sign = 1.0 if self._rng.random() < 0.5 else -1.0
+            # Electron noise std sqrt(electrons + read^2), drawn straight in grey levels.
+            std = cv2.sqrt(cv2.addWeighted(albedo, gain, albedo, 0.0, ambient_e + sensor.read_noise_e**2))
+            noise = cv2.multiply(std, self._bank[start : start + n].reshape(albedo.shape), scale=self.noise_scale * sign * grey)
+        else:
+            noise = np.zeros_like(albedo)
+        # Signal plus noise in grey levels, rounded and saturated to 8 bits in one pass.
+        return cv2.addWeighted(albedo, gain * grey, noise, 1.0, ambient_e * grey, dtype=cv2.CV_8U)
 
     def render(self, q: NDArray[np.float64]) -> NDArray[np.uint8]:
         """One call: stage pose (m, rad) in, 659x494 uint8 image out."""
