@@ -50,20 +50,32 @@ def crop(a: NDArray, border: int) -> NDArray:
     return a[border : a.shape[0] - border, border : a.shape[1] - border]
 
 
+def feature_gradient(image: NDArray, border: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """``image_gradient(image)`` cropped by ``border``, filtering only the pixels the crop needs."""
+    r = len(DERIVATIVE_TAPS) // 2
+    if border < r:
+        return tuple(crop(g, border) for g in image_gradient(image))
+    # At least r pixels in from the edge the filter never reaches the extrapolated border.
+    gu, gv = image_gradient(crop(image, border - r))
+    return crop(gu, r), crop(gv, r)
+
+
 def gradient_energy(image: NDArray, border: int = 10) -> float:
     """G per pixel: the mean over feature pixels of g = ||grad I||^2 (eqs. 16-17, divided by N)."""
-    gu, gv = image_gradient(image)
-    gu, gv = crop(gu, border), crop(gv, border)
+    gu, gv = feature_gradient(image, border)
     return (cv2.norm(gu, cv2.NORM_L2SQR) + cv2.norm(gv, cv2.NORM_L2SQR)) / gu.size
 
 
-def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int = 10) -> NDArray[np.float32]:
+def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int = 10,
+                          cropped: bool = False) -> NDArray[np.float32]:
     """L_I = -grad(I) L_x (eqs. 8-12) for every feature pixel, columns (vx, vy, vz, wx, wy, wz).
 
     Row order is ViSP's (i outer, j inner). The vz column is included for the intensity-only
-    baseline; the hybrid law drops it.
+    baseline; the hybrid law drops it. ``cropped``: ``gu``, ``gv`` are the feature pixels'
+    gradients already (as :func:`feature_gradient` gives them), not full-frame ones.
     """
-    gu, gv = crop(gu, border), crop(gv, border)
+    if not cropped:
+        gu, gv = crop(gu, border), crop(gv, border)
     h, w = gu.shape
     x = ((np.arange(border, border + w, dtype=np.float64) - k.u0) / k.px).astype(np.float32)[None, :]
     y = ((np.arange(border, border + h, dtype=np.float64) - k.v0) / k.py).astype(np.float32)[:, None]
@@ -78,6 +90,86 @@ def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int =
     L[4] = (1 + x * x) * Ix + x * y * Iy
     L[5] = x * Iy - y * Ix
     return L.reshape(6, h * w).T
+
+
+def gram(L: NDArray[np.float32], block_rows: int = 4096) -> NDArray[np.float64]:
+    """L^T L in float64, accumulated over row blocks small enough to stay in cache."""
+    out = np.zeros((L.shape[1], L.shape[1]))
+    for start in range(0, L.shape[0], block_rows):
+        b = L[start : start + block_rows].astype(np.float64)
+        out += b.T @ b
+    return out
+
+
+def _eq12_polynomials(k: Intrinsics) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Eq. 12 as polynomials: column c of L_I is gu P[c](x, y) + gv Q[c](x, y).
+
+    P[c, q, p] is the coefficient of y^q x^p; the intrinsics' px, py, 1/Z are folded in.
+    """
+    P, Q = np.zeros((6, 3, 3)), np.zeros((6, 3, 3))
+    inv_z = 1.0 / k.depth_m
+    P[0, 0, 0] = Q[1, 0, 0] = inv_z
+    P[2, 0, 1], Q[2, 1, 0] = -inv_z, -inv_z
+    P[3, 1, 1], Q[3, 0, 0], Q[3, 2, 0] = -1.0, -1.0, -1.0
+    P[4, 0, 0], P[4, 0, 2], Q[4, 1, 1] = 1.0, 1.0, 1.0
+    P[5, 1, 0], Q[5, 0, 1] = -1.0, 1.0
+    return P * k.px, Q * k.py
+
+
+def _monomials(k: Intrinsics, border: int, shape: tuple[int, int], degree: int) -> tuple[NDArray, NDArray]:
+    """(y^q per feature row, x^p per feature column) for q, p <= ``degree``, in float64."""
+    h, w = shape
+    y = (np.arange(border, border + h) - k.v0) / k.py
+    x = (np.arange(border, border + w) - k.u0) / k.px
+    powers = np.arange(degree + 1)
+    return y[:, None] ** powers, x[:, None] ** powers
+
+
+def _moments(f: NDArray[np.float32], Y: NDArray, X: NDArray) -> NDArray[np.float64]:
+    """M[q, p] = sum over pixels of y^q x^p f (x per column, y per row)."""
+    return Y.T @ (f @ X.astype(f.dtype, copy=False))
+
+
+class LuminanceMoments:
+    """L^T L and L^T e of eq. 12's L_I from the gradient alone, without forming the N x 6 L_I.
+
+    Every column of L_I is gu P(x, y) + gv Q(x, y) with x constant along image columns and
+    y along rows, so both products reduce to moments sum(y^q x^p f) of a few images f, one
+    matrix product each. ``gu``, ``gv``: the feature pixels' gradient (grey levels per pixel).
+    """
+
+    def __init__(self, gu: NDArray[np.float32], gv: NDArray[np.float32], k: Intrinsics, border: int,
+                 block_rows: int = 64):
+        self.gu, self.gv = np.ascontiguousarray(gu), np.ascontiguousarray(gv)
+        P, Q = _eq12_polynomials(k)
+        self._P, self._Q = P.reshape(6, 9), Q.reshape(6, 9)
+        self._Y, self._X = _monomials(k, border, self.gu.shape, 2)
+        Y4, X4 = _monomials(k, border, self.gu.shape, 4)
+        M = np.zeros((3, 5, 5))
+        # In float64, a few rows at a time: small temporaries are reused, not page-faulted in.
+        for r in range(0, self.gu.shape[0], block_rows):
+            u, v = self.gu[r : r + block_rows].astype(np.float64), self.gv[r : r + block_rows].astype(np.float64)
+            for i, f in enumerate((u * u, u * v, v * v)):
+                M[i] += _moments(f, Y4[r : r + block_rows], X4)
+        # Products of two degree-2 polynomials: (q, p) x (q', p') -> moment (q + q', p + p').
+        q, p = np.divmod(np.arange(9), 3)
+        uu, uv, vv = M[:, q[:, None] + q[None, :], p[:, None] + p[None, :]]
+        P, Q = self._P, self._Q
+        cross = P @ uv @ Q.T
+        self.LtL = P @ uu @ P.T + cross + cross.T + Q @ vv @ Q.T
+        """L^T L (6 x 6, float64)."""
+
+    def Lte(self, e: NDArray[np.float32]) -> NDArray[np.float64]:
+        """L^T e for an error ``e`` over the feature pixels (row-major)."""
+        e = e.reshape(self.gu.shape)
+        Mu = _moments(cv2.multiply(e, self.gu), self._Y, self._X)
+        Mv = _moments(cv2.multiply(e, self.gv), self._Y, self._X)
+        return self._P @ Mu.ravel() + self._Q @ Mv.ravel()
+
+
+def _saturated(image: NDArray) -> bool:
+    """Any pixel at (or above) the 8-bit full scale?"""
+    return float(cv2.minMaxLoc(image)[1]) >= 255.0
 
 
 class PhotometricFeature:
@@ -127,8 +219,16 @@ class PhotometricFeature:
         self.desired = gaussian_blur(self.sharp_desired, total)
         self._desired_roi = np.ascontiguousarray(crop(self.desired, self.border)).ravel()
         self._desired_mean = float(self._desired_roi.mean())
-        self.L_desired = luminance_interaction(*image_gradient(self.desired), self.intrinsics, self.border)
-        self._LtL_desired = self.L_desired.T.astype(np.float64) @ self.L_desired.astype(np.float64)
+        self._moments = LuminanceMoments(*feature_gradient(self.desired, self.border), self.intrinsics, self.border)
+        self._L_desired: NDArray[np.float32] | None = None
+
+    @property
+    def L_desired(self) -> NDArray[np.float32]:
+        """L_I (N x 6) of the reference, built on first use (the desired mode needs only its moments)."""
+        if self._L_desired is None:
+            m = self._moments
+            self._L_desired = luminance_interaction(m.gu, m.gv, self.intrinsics, self.border, cropped=True)
+        return self._L_desired
 
     @property
     def size(self) -> int:
@@ -140,7 +240,7 @@ class PhotometricFeature:
         The gain is the ratio of mean grey levels over pixels that are not clipped at 255
         (clipped pixels would bias it); 1 without light compensation.
         """
-        saturated = float(cv2.minMaxLoc(roi)[1]) >= 255.0
+        saturated = _saturated(roi)
         if not self.light_compensation:
             return 1.0, saturated
         if not saturated:
@@ -167,16 +267,17 @@ class PhotometricFeature:
         e = 0, so a brighter light does not bias the pose through clipped highlights.
         """
         b = self.border
+        current = image  # uint8 and unsmoothed: e = I / gain - I* straight from the 8-bit pixels
         if self.smoothing_px > 0 or image.dtype != np.uint8:
-            e = np.ascontiguousarray(crop(self.compensated(image), b)).ravel() - self._desired_roi
-            saturated = image.dtype == np.uint8
-        else:  # one pass: e = I / gain - I* straight from the 8-bit pixels
-            roi = crop(image, b)
-            gain, saturated = self._gain(roi)
-            desired = self._desired_roi.reshape(roi.shape)
-            e = cv2.addWeighted(roi, 1.0 / max(gain, 1e-6), desired, -1.0, 0.0, dtype=cv2.CV_32F).ravel()
-        if saturated:
-            e[crop(image, b).ravel() == 255] = 0.0
+            current = np.asarray(image, np.float32)
+            if self.smoothing_px > 0:
+                current = gaussian_blur(current, self.smoothing_px)
+        roi = crop(current, b)
+        gain, _ = self._gain(roi)
+        desired = self._desired_roi.reshape(roi.shape)
+        e = cv2.addWeighted(roi, 1.0 / max(gain, 1e-6), desired, -1.0, 0.0, dtype=cv2.CV_32F).ravel()
+        if image.dtype == np.uint8 and _saturated(raw := crop(image, b)):
+            e[raw.ravel() == 255] = 0.0
         return e
 
     def interaction_matrix(self, image: NDArray | None = None) -> NDArray[np.float32]:
@@ -191,9 +292,9 @@ class PhotometricFeature:
     def normal_equations(self, image: NDArray, e: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
         """(L^T L, L^T e) in float64, 6x6 and 6: all the control law needs of L_I."""
         if self.mode == "desired":
-            return self._LtL_desired, (e @ self.L_desired).astype(np.float64)
+            return self._moments.LtL, self._moments.Lte(e)
         L = self.interaction_matrix(image)
-        return L.T.astype(np.float64) @ L.astype(np.float64), (e @ L).astype(np.float64)
+        return gram(L), (e @ L).astype(np.float64)
 
 
 def _frequency_grid(h: int, w: int) -> tuple[NDArray, NDArray]:
@@ -319,25 +420,27 @@ class GradientEnergyFeature:
         self.light_compensation = light_compensation
         desired = np.asarray(desired, np.float32)
         self._desired_mean = float(crop(desired, border).mean())
-        var = self._noise_var(desired) / max(desired_frames, 1)
+        var = self._noise_var(self._mean_grey(desired)) / max(desired_frames, 1)
         self.model = DefocusModel(desired, border, var)
         self.G_desired = gradient_energy(desired, border) - DERIVATIVE_NOISE_GAIN * var
 
     def _mean_grey(self, image: NDArray) -> float:
         return float(cv2.mean(crop(image, self.border))[0])
 
-    def _noise_var(self, image: NDArray) -> float:
+    def _noise_var(self, mean_grey: float) -> float:
+        """Per-pixel sensor noise variance (grey^2) at a mean grey level."""
         if self.noise_variance is None:
             return 0.0
-        return float(self.noise_variance(self._mean_grey(image)))
+        return float(self.noise_variance(mean_grey))
 
     def energy(self, image: NDArray) -> float:
         """G per pixel of ``image`` less the expected noise contribution.
 
         Light compensation scales the image by s = mean(I*)/mean(I), i.e. G by s^2.
         """
-        var = self._noise_var(image)
-        scale = self._desired_mean / max(self._mean_grey(image), 1e-6) if self.light_compensation else 1.0
+        mean_grey = self._mean_grey(image)
+        var = self._noise_var(mean_grey)
+        scale = self._desired_mean / max(mean_grey, 1e-6) if self.light_compensation else 1.0
         return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * var)
 
     def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
@@ -360,7 +463,7 @@ class GradientEnergyFeature:
         Two terms: the cross term 2 sum(grad I . grad n) / N and the fluctuation of the
         noise floor sum(|grad n|^2) / N, with an effective N/4 for the filter's correlation.
         """
-        var = self._noise_var(image)
+        var = self._noise_var(self._mean_grey(image))
         n_eff = (image.shape[0] - 2 * self.border) * (image.shape[1] - 2 * self.border) / 4.0
         g = max(self.G_desired, 0.0)
         floor = DERIVATIVE_NOISE_GAIN * var

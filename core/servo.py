@@ -13,6 +13,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Iterator, Literal
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -282,7 +283,7 @@ class ServoRunner:
             meas = self.gradient.measure(image, self.focus_side.side)
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
-        noise_var = self._noise_variance(float(image.mean()))
+        noise_var = self._noise_variance(cv2.mean(image)[0])
         if isinstance(self.law, HybridLaw):
             peak = self.focus_peak.estimate(noise_G)
             self._z_peak = None

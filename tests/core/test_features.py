@@ -17,8 +17,10 @@ from core.features import (
     FocusSide,
     GradientEnergyFeature,
     Intrinsics,
+    LuminanceMoments,
     PhotometricFeature,
     crop,
+    feature_gradient,
     gradient_energy,
     image_gradient,
     luminance_interaction,
@@ -75,6 +77,18 @@ def test_gradient_matches_visp_formula_on_random_uint8():
               + 112 * (I[i + 3, j] - I[i - 3, j])) / 8418
         assert gu[i, j] == pytest.approx(hu, abs=1e-4)
         assert gv[i, j] == pytest.approx(hv, abs=1e-4)
+
+
+@pytest.mark.parametrize("border", [0, 2, 3, 10, 31])
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_feature_gradient_is_the_cropped_full_frame_gradient(border, dtype):
+    img = np.random.default_rng(5).integers(0, 256, size=(70, 90)).astype(dtype)
+    gu, gv = image_gradient(img)
+    fu, fv = feature_gradient(img, border)
+    assert fu.shape == fv.shape == crop(img, border).shape
+    # Equal up to float rounding: OpenCV's SIMD blocking depends on the image width.
+    np.testing.assert_allclose(fu, crop(gu, border), rtol=0, atol=1e-6 * np.abs(gu).max())
+    np.testing.assert_allclose(fv, crop(gv, border), rtol=0, atol=1e-6 * np.abs(gv).max())
 
 
 def test_gradient_energy_is_mean_squared_gradient_over_feature_pixels(smooth_random):
@@ -387,6 +401,21 @@ def test_normal_equations_equal_naive_products(pair, mode):
     np.testing.assert_allclose(LtL, L.T @ L, rtol=1e-5, atol=1e-9 * np.abs(L.T @ L).max())
     np.testing.assert_allclose(Lte, L.T @ e.astype(np.float64), rtol=1e-4, atol=1e-6 * np.abs(L.T @ e).max())
     assert LtL.dtype == np.float64 and Lte.dtype == np.float64 and LtL.shape == (6, 6) and Lte.shape == (6,)
+
+
+@pytest.mark.parametrize("k", [K_MICRO, Intrinsics(px=260.0, py=240.0, u0=150.0, v0=130.0, depth_m=0.5)],
+                         ids=["microscope", "wide-angle"])
+@pytest.mark.parametrize("border", [10, 23])
+def test_luminance_moments_equal_products_of_the_explicit_interaction_matrix(smooth_random, k, border):
+    L = luminance_interaction(*image_gradient(smooth_random), k, border).astype(np.float64)
+    e = np.random.default_rng(3).standard_normal(L.shape[0]).astype(np.float32)
+    m = LuminanceMoments(*feature_gradient(smooth_random, border), k, border)
+    LtL = L.T @ L
+    np.testing.assert_allclose(m.LtL, LtL, rtol=1e-5, atol=1e-9 * np.abs(LtL).max())
+    # |L_c . e| <= |L_c| |e|: the scale against which rounding in L^T e is judged.
+    scale = np.sqrt(np.diag(LtL)) * np.linalg.norm(e)
+    np.testing.assert_allclose(m.Lte(e), L.T @ e.astype(np.float64), rtol=0, atol=1e-6 * scale.max())
+    np.testing.assert_array_less(np.abs(m.Lte(e) - L.T @ e.astype(np.float64)), 1e-6 * scale)
 
 
 def test_saturated_pixels_carry_no_error(pair):
