@@ -130,6 +130,27 @@ def _moments(f: NDArray[np.float32], Y: NDArray, X: NDArray) -> NDArray[np.float
     return Y.T @ (f @ X.astype(f.dtype, copy=False))
 
 
+def _gradient_product_moments(gu: NDArray[np.float32], gv: NDArray[np.float32], Y: NDArray, X: NDArray,
+                              block_rows: int = 32) -> NDArray[np.float64]:
+    """The moments of gu^2, gu gv and gv^2 (3 x q x p), in float64.
+
+    A few rows at a time, in buffers reused across blocks: they stay in cache, and large
+    temporaries would be page-faulted in afresh on every rebuild.
+    """
+    h, w = gu.shape
+    M = np.zeros((3, Y.shape[1], X.shape[1]))
+    uv, f = np.empty((2, block_rows, w)), np.empty((3, block_rows, w))
+    for r in range(0, h, block_rows):
+        n = min(block_rows, h - r)
+        u, v, fn = uv[0, :n], uv[1, :n], f[:, :n]
+        u[...], v[...] = gu[r : r + n], gv[r : r + n]
+        np.multiply(u, u, out=fn[0])
+        np.multiply(u, v, out=fn[1])
+        np.multiply(v, v, out=fn[2])
+        M += np.matmul(Y[r : r + n].T, np.matmul(fn, X))
+    return M
+
+
 class LuminanceMoments:
     """L^T L and L^T e of eq. 12's L_I from the gradient alone, without forming the N x 6 L_I.
 
@@ -138,19 +159,12 @@ class LuminanceMoments:
     matrix product each. ``gu``, ``gv``: the feature pixels' gradient (grey levels per pixel).
     """
 
-    def __init__(self, gu: NDArray[np.float32], gv: NDArray[np.float32], k: Intrinsics, border: int,
-                 block_rows: int = 64):
+    def __init__(self, gu: NDArray[np.float32], gv: NDArray[np.float32], k: Intrinsics, border: int):
         self.gu, self.gv = np.ascontiguousarray(gu), np.ascontiguousarray(gv)
         P, Q = _eq12_polynomials(k)
         self._P, self._Q = P.reshape(6, 9), Q.reshape(6, 9)
         self._Y, self._X = _monomials(k, border, self.gu.shape, 2)
-        Y4, X4 = _monomials(k, border, self.gu.shape, 4)
-        M = np.zeros((3, 5, 5))
-        # In float64, a few rows at a time: small temporaries are reused, not page-faulted in.
-        for r in range(0, self.gu.shape[0], block_rows):
-            u, v = self.gu[r : r + block_rows].astype(np.float64), self.gv[r : r + block_rows].astype(np.float64)
-            for i, f in enumerate((u * u, u * v, v * v)):
-                M[i] += _moments(f, Y4[r : r + block_rows], X4)
+        M = _gradient_product_moments(self.gu, self.gv, *_monomials(k, border, self.gu.shape, 4))
         # Products of two degree-2 polynomials: (q, p) x (q', p') -> moment (q + q', p + p').
         q, p = np.divmod(np.arange(9), 3)
         uu, uv, vv = M[:, q[:, None] + q[None, :], p[:, None] + p[None, :]]
@@ -400,6 +414,8 @@ class GradientEnergyMeasurement:
     """dG/dZ in grey^2 px^-2 per metre of stage z, per pixel (eqs. 20-21), sign from the focus side."""
     distance_m: float
     """|Z - Z*| implied by sigma (eq. 15): a bound on a sensible z step."""
+    noise: float
+    """Std of G from sensor noise (:meth:`GradientEnergyFeature.noise`)."""
 
 
 class GradientEnergyFeature:
@@ -438,10 +454,11 @@ class GradientEnergyFeature:
 
         Light compensation scales the image by s = mean(I*)/mean(I), i.e. G by s^2.
         """
-        mean_grey = self._mean_grey(image)
-        var = self._noise_var(mean_grey)
+        return self._energy(image, self._mean_grey(image))
+
+    def _energy(self, image: NDArray, mean_grey: float) -> float:
         scale = self._desired_mean / max(mean_grey, 1e-6) if self.light_compensation else 1.0
-        return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * var)
+        return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * self._noise_var(mean_grey))
 
     def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
         """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below.
@@ -450,12 +467,13 @@ class GradientEnergyFeature:
         cancels the model's small absolute bias (image border, mirror extension); L_G is
         scaled by G*/G(0) to the measured units.
         """
-        G = self.energy(image)
+        mean_grey = self._mean_grey(image)
+        G = self._energy(image, mean_grey)
         e_G = G - self.G_desired
         scale = self.G_desired / self.model.G0
         sigma = self.model.sigma_from_ratio(G / self.G_desired)
         L_G = side * self.m * scale * self.model.dG_dsigma(sigma)
-        return GradientEnergyMeasurement(G, e_G, sigma, L_G, sigma / self.m)
+        return GradientEnergyMeasurement(G, e_G, sigma, L_G, sigma / self.m, self._noise_std(image.shape, mean_grey))
 
     def noise(self, image: NDArray) -> float:
         """Approximate std of one G-per-pixel measurement caused by sensor noise.
@@ -463,10 +481,12 @@ class GradientEnergyFeature:
         Two terms: the cross term 2 sum(grad I . grad n) / N and the fluctuation of the
         noise floor sum(|grad n|^2) / N, with an effective N/4 for the filter's correlation.
         """
-        var = self._noise_var(self._mean_grey(image))
-        n_eff = (image.shape[0] - 2 * self.border) * (image.shape[1] - 2 * self.border) / 4.0
+        return self._noise_std(image.shape, self._mean_grey(image))
+
+    def _noise_std(self, shape: tuple[int, ...], mean_grey: float) -> float:
+        n_eff = (shape[0] - 2 * self.border) * (shape[1] - 2 * self.border) / 4.0
         g = max(self.G_desired, 0.0)
-        floor = DERIVATIVE_NOISE_GAIN * var
+        floor = DERIVATIVE_NOISE_GAIN * self._noise_var(mean_grey)
         return float(np.sqrt((4.0 * g * floor / 2.0 + 2.0 * floor**2) / n_eff))
 
 

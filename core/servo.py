@@ -278,7 +278,7 @@ class ServoRunner:
         LtL, Lte = self.photometric.normal_equations(image, e)
         eI = float(e @ e) / e.size
         t2 = time.perf_counter()
-        noise_G = self.gradient.noise(image)
+        noise_G = meas.noise
         if self.focus_side.update(meas.G, self._prev_pred_dG, noise_G):
             meas = self.gradient.measure(image, self.focus_side.side)
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),

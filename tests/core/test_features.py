@@ -305,6 +305,9 @@ def test_energy_removes_the_expected_noise_floor(microscope):
     f0 = GradientEnergyFeature(clean, M_PX_PER_M)
     assert abs(f.energy(noisy) - f0.energy(clean)) < 0.01 * f0.energy(clean)
     assert f0.energy(noisy) - f0.energy(clean) > 1.0  # the floor (~1.6 grey^2/px^2) is real
+    meas = f.measure(noisy, 1.0)
+    assert meas.G == f.energy(noisy) and meas.noise == f.noise(noisy) > 0
+    assert f0.measure(noisy, 1.0).noise == f0.noise(noisy) == 0
 
 
 # ----------------------------------------------------------------------------------------
