@@ -201,17 +201,15 @@ class SimulatedMicroscope:
         if hi < 0.7:
             # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
             lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-            cv2.accumulateProduct(self._pixel_map(0.5 * var_grid), lap, sharp)
-            return sharp
+            return cv2.add(sharp, cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
         var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
         stack = gaussian_blurs(sharp, levels)
-        out = stack[0].copy()
-        w, step = np.empty_like(out), np.empty_like(out)
+        out = stack[0]
         for k in range(1, len(levels)):
             v0, v1 = levels[k - 1] ** 2, levels[k] ** 2
-            np.clip(np.divide(np.subtract(var_map, v0, out=w), v1 - v0, out=w), 0.0, 1.0, out=w)
-            cv2.accumulateProduct(w, np.subtract(stack[k], stack[k - 1], out=step), out)
+            w = cv2.min(cv2.max(cv2.multiply(cv2.subtract(var_map, v0), 1.0 / (v1 - v0)), 0.0), 1.0)
+            out = cv2.add(out, cv2.multiply(w, cv2.subtract(stack[k], stack[k - 1])))
         return out
 
     def _pixel_map(self, grid: NDArray[np.float32]) -> NDArray[np.float32]:
