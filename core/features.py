@@ -121,8 +121,7 @@ def _monomials(k: Intrinsics, border: int, shape: tuple[int, int], degree: int) 
     h, w = shape
     y = (np.arange(border, border + h) - k.v0) / k.py
     x = (np.arange(border, border + w) - k.u0) / k.px
-    powers = np.arange(degree + 1)
-    return y[:, None] ** powers, x[:, None] ** powers
+    return np.vander(y, degree + 1, increasing=True), np.vander(x, degree + 1, increasing=True)
 
 
 def _moments(f: NDArray[np.float32], Y: NDArray, X: NDArray) -> NDArray[np.float64]:
