@@ -11,8 +11,13 @@ from core.servo import ServoRunner
 SIZES = ((659, 494), (320, 240))
 
 
-def iteration_benchmark(max_iterations: int = 150, warmup: int = 3) -> dict[str, dict[str, float]]:
-    """Run a paper-6dof trial at each size; return median render/features/control/total ms."""
+def iteration_benchmark(max_iterations: int = 150, warmup: int = 3) -> dict[str, dict[str, float | None]]:
+    """Run a paper-6dof trial at each size; return median render/features/control/total ms.
+
+    ``approach_total_ms`` and ``refine_total_ms`` split the total median at the start of the
+    refinement phase (see :class:`core.servo.StopRule`): the approach has the blurred frames,
+    the reference rebuilds and the coarse-to-fine smoothing; the refinement is in focus.
+    """
     die = procedural_die()
     out: dict[str, dict[str, float]] = {}
     for w, h in SIZES:
@@ -23,9 +28,18 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3) -> dict[str,
         r = np.array([rec.render_ms for rec in recs])
         f = np.array([rec.features_ms for rec in recs])
         c = np.array([rec.control_ms for rec in recs])
+        total = r + f + c
+        refining = np.array([runner.refining_since is not None and rec.iteration >= runner.refining_since
+                             for rec in recs])
         out[f"{w}x{h}"] = {
             "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
-            "control_ms": float(np.median(c)), "total_ms": float(np.median(r + f + c)),
+            "control_ms": float(np.median(c)), "total_ms": float(np.median(total)),
             "iterations": len(recs),
+            "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
         }
     return out
+
+
+def _median(values: np.ndarray) -> float | None:
+    """Median, or None (JSON null) for a phase the trial never reached."""
+    return float(np.median(values)) if values.size else None

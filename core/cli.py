@@ -184,6 +184,10 @@ def cmd_sweep_z(args) -> int:
     return 0
 
 
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 def cmd_bench(args) -> int:
     from core.bench import iteration_benchmark
 
@@ -193,7 +197,8 @@ def cmd_bench(args) -> int:
     else:
         for size, r in result.items():
             print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
-                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']})")
+                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}; "
+                  f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])})")
     return 0
 
 

@@ -160,3 +160,14 @@ def test_sweep_z_json():
     peak = max(range(len(G)), key=G.__getitem__)
     assert abs(z[peak]) <= 40.0  # Fig. 3: a single optimum at focus
     assert G[peak] > 5 * max(G[0], G[-1])
+
+
+def test_bench_json_keys():
+    """Not a timing test: the documented keys, and the refinement phase absent from a short trial."""
+    rc, out, err = _run(["bench", "--json", "--max-iter=12"])
+    assert rc == 0, err
+    result = json.loads(out.strip().splitlines()[-1])
+    assert set(result) == {"659x494", "320x240"}
+    for r in result.values():
+        assert all(r[k] > 0 for k in ("render_ms", "features_ms", "control_ms", "total_ms", "approach_total_ms"))
+        assert r["refine_total_ms"] is None and r["iterations"] == 9
