@@ -14,33 +14,47 @@ off-axis, is outside its basin and the trial stops after ~40 iterations with the
 the view, so that median covers the approach only (refine_total_ms is null)."""
 
 
-def iteration_benchmark(max_iterations: int = 150, warmup: int = 3) -> dict[str, dict[str, float | None]]:
+def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
+                        repeat: int = 1) -> dict[str, dict[str, float | None]]:
     """Run a paper-6dof trial at each size; return median render/features/control/total ms.
 
-    ``approach_total_ms`` and ``refine_total_ms`` split the total median at the start of the
-    refinement phase (see :class:`core.servo.StopRule`): the approach has the blurred frames,
-    the reference rebuilds and the coarse-to-fine smoothing; the refinement is in focus.
+    With ``repeat`` > 1 the same seeded trial runs that many times (identical work, iteration
+    for iteration) and each iteration keeps its fastest run before the median: on a shared
+    machine that filters out time stolen by other tenants. ``approach_total_ms`` and
+    ``refine_total_ms`` split the total median at the start of the refinement phase (see
+    :class:`core.servo.StopRule`): the approach has the blurred frames, the reference rebuilds
+    and the coarse-to-fine smoothing; the refinement is in focus.
     """
+    if repeat < 1:
+        raise ValueError("repeat must be >= 1")
     die = procedural_die()
-    out: dict[str, dict[str, float]] = {}
+    out: dict[str, dict[str, float | None]] = {}
     for w, h in SIZES:
-        runner = ServoRunner(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations), die)
-        recs = list(runner.run())[warmup:]
-        if not recs:
-            raise ValueError(f"the {w}x{h} trial stopped before the benchmark could time it")
-        r = np.array([rec.render_ms for rec in recs])
-        f = np.array([rec.features_ms for rec in recs])
-        c = np.array([rec.control_ms for rec in recs])
-        total = r + f + c
-        refining = np.array([runner.refining_since is not None and rec.iteration >= runner.refining_since
-                             for rec in recs])
+        runs = [_timed_trial(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
+                             die, warmup) for _ in range(repeat)]
+        if len({t.shape for t, _ in runs}) != 1:
+            raise ValueError(f"the repeated {w}x{h} trials differ in length: not the same work")
+        times = np.min([t for t, _ in runs], axis=0)  # (iterations, 4): render, features, control, total
+        refining = runs[0][1]
+        r, f, c, total = times.T
         out[f"{w}x{h}"] = {
             "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
             "control_ms": float(np.median(c)), "total_ms": float(np.median(total)),
-            "iterations": len(recs),
+            "iterations": len(total), "repeat": repeat,
             "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
         }
     return out
+
+
+def _timed_trial(config, die, warmup: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-iteration (render, features, control, total) ms after ``warmup``, and which iterations refine."""
+    runner = ServoRunner(config, die)
+    recs = list(runner.run())[warmup:]
+    if not recs:
+        raise ValueError(f"the {config.width_px}x{config.height_px} trial stopped before the benchmark could time it")
+    t = np.array([(rec.render_ms, rec.features_ms, rec.control_ms) for rec in recs])
+    refining = np.array([runner.refining_since is not None and rec.iteration >= runner.refining_since for rec in recs])
+    return np.column_stack([t, t.sum(axis=1)]), refining
 
 
 def _median(values: np.ndarray) -> float | None:

@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial")
     b.add_argument("--json", action="store_true")
     b.add_argument("--max-iter", type=_positive_int, default=150)
+    b.add_argument("--repeat", type=_positive_int, default=1,
+                   help="run the same seeded trial N times; each iteration keeps its fastest run")
 
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
@@ -191,13 +193,14 @@ def _ms(value: float | None) -> str:
 def cmd_bench(args) -> int:
     from core.bench import iteration_benchmark
 
-    result = iteration_benchmark(max_iterations=args.max_iter)
+    result = iteration_benchmark(max_iterations=args.max_iter, repeat=args.repeat)
     if args.json:
         print(json.dumps(result))
     else:
         for size, r in result.items():
+            runs = "" if r["repeat"] == 1 else f", fastest of {r['repeat']} runs"
             print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
-                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}; "
+                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
                   f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])})")
     return 0
 

@@ -71,6 +71,7 @@ def _assert_usage_error(argv):
     ["trial", "--bogus-flag"],
     ["sweep-z", "--noise=abc"],
     ["bench", "--max-iter=-3"],
+    ["bench", "--repeat=0"],
 ], ids=lambda a: " ".join(a) or "<no args>")
 def test_bad_arguments(argv):
     _assert_usage_error(argv)
@@ -164,10 +165,10 @@ def test_sweep_z_json():
 
 def test_bench_json_keys():
     """Not a timing test: the documented keys, and the refinement phase absent from a short trial."""
-    rc, out, err = _run(["bench", "--json", "--max-iter=12"])
+    rc, out, err = _run(["bench", "--json", "--max-iter=12", "--repeat=2"])
     assert rc == 0, err
     result = json.loads(out.strip().splitlines()[-1])
     assert set(result) == {"659x494", "320x240"}
     for r in result.values():
         assert all(r[k] > 0 for k in ("render_ms", "features_ms", "control_ms", "total_ms", "approach_total_ms"))
-        assert r["refine_total_ms"] is None and r["iterations"] == 9
+        assert r["refine_total_ms"] is None and r["iterations"] == 9 and r["repeat"] == 2
