@@ -243,6 +243,8 @@ class LabSnapshot:
     notices: tuple[Notice, ...]
     busy: str | None = None
     """What the servo thread is doing when it is not servoing ("computing the z sweep")."""
+    refining_since: int | None = None
+    """Iteration at which the trial's low-gain refinement phase began (None before)."""
 
 
 def records_csv(records: tuple[IterationRecord, ...] | list[IterationRecord]) -> str:
@@ -695,7 +697,7 @@ class LabState:
             record_times=tuple(self._record_times), live_image=r.last_image,
             desired_image=r.desired_image, error_image=r.error_image(), trajectory_camera=traj,
             loop_rate_hz=self._loop_rate(), z_sweep=self._sweep, notices=tuple(self._notices),
-            busy=self._busy,
+            busy=self._busy, refining_since=r.refining_since,
         )
 
 

@@ -531,6 +531,9 @@ class LabPanels:
         if snap.done:
             verdict = "<b>converged</b>" if snap.converged else "<b style='color:#c92a2a'>not converged</b>"
             stop = f"{verdict}: {escape(snap.stop_reason or '')}"
+        elif snap.refining_since is not None:
+            stop = (f"refining since iteration {snap.refining_since}: the stop rule holds, "
+                    f"averaging the noise at a lower gain")
         else:
             stop = "not converged yet"
         speed = "max" if snap.iterations_per_s is None else f"{snap.iterations_per_s:g}"

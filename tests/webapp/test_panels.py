@@ -78,6 +78,15 @@ def test_images_and_status_follow_the_trial(app, gui, panels):
     assert "error x" in p.status.content
 
 
+def test_status_shows_the_refinement_phase(app, gui, panels):
+    p = panels
+    s = gui.settle()
+    while s.refining_since is None and not s.done and s.iteration < 200:
+        s = gui.click(p.step_button)
+    assert s.refining_since is not None and not s.done, s.stop_reason
+    assert f"refining since iteration {s.refining_since}" in p.status.content
+
+
 def test_sliders_reach_the_servo(app, gui, panels):
     p = panels
     assert gui.set(p.lam, 12.5).gains.lam == 12.5
