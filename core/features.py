@@ -299,7 +299,8 @@ class PhotometricFeature:
             return self.L_desired
         if image is None:
             raise ValueError(f"interaction mode {self.mode!r} needs the current image")
-        L = luminance_interaction(*image_gradient(self.compensated(image)), self.intrinsics, self.border)
+        L = luminance_interaction(*feature_gradient(self.compensated(image), self.border), self.intrinsics,
+                                  self.border, cropped=True)
         return L if self.mode == "current" else 0.5 * (L + self.L_desired)
 
     def normal_equations(self, image: NDArray, e: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
