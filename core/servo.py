@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Iterator, Literal
 
@@ -30,6 +31,9 @@ Array = NDArray[np.float64]
 UM, DEG = 1e-6, math.pi / 180.0
 POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
+_FEATURE_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hvslab-features")
+"""The second core: e_I and L^T e are computed there while G is measured (OpenCV and numpy
+release the GIL). One worker shared by every runner; results do not depend on it."""
 
 
 @dataclass(frozen=True)
@@ -300,15 +304,23 @@ class ServoRunner:
             if it == k:
                 self.set_light(level)
         t0 = time.perf_counter()
+        hybrid = isinstance(self.law, HybridLaw)
+        # The focus-peak fit needs only past samples: it runs on the other core during render.
+        peak_fit = _FEATURE_WORKER.submit(self.focus_peak.fit) if hybrid else None
         q = self.stage.pose()
         image = self.microscope.render(q)
         t1 = time.perf_counter()
         side = self.focus_side.side
+        # Speculatively against the current reference, in parallel with G; recomputed below in
+        # the (approach-only) case where G's sigma makes set_blur rebuild the reference.
+        photometric = _FEATURE_WORKER.submit(self._photometric_terms, image)
         meas = self.gradient.measure(image, side)
+        e, LtL, Lte = photometric.result()
         if cfg.method == "hybrid" and cfg.defocus_aware:
+            version = self.photometric.reference_version
             self.photometric.set_blur(meas.sigma_px, self._smoothing_px)
-        e = self.photometric.error(image)
-        LtL, Lte = self.photometric.normal_equations(image, e)
+            if self.photometric.reference_version != version:
+                e, LtL, Lte = self._photometric_terms(image)
         eI = float(e @ e) / e.size
         t2 = time.perf_counter()
         noise_G = meas.noise
@@ -317,8 +329,8 @@ class ServoRunner:
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
-        if isinstance(self.law, HybridLaw):
-            peak = self.focus_peak.estimate(noise_G)
+        if hybrid:
+            peak = self.focus_peak.estimate(noise_G, peak_fit.result())
             self._z_peak = None
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]
@@ -332,7 +344,7 @@ class ServoRunner:
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
-        if isinstance(self.law, HybridLaw) and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0)):
+        if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0)):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit.
             self.focus_peak.add(q[2], meas.G, meas.sigma_px)
@@ -367,6 +379,11 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
+
+    def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array]:
+        """e_I (eq. 6) and the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``."""
+        e = self.photometric.error(image)
+        return (e, *self.photometric.normal_equations(image, e))
 
     @staticmethod
     def _aligned(remaining: Array) -> bool:

@@ -286,3 +286,39 @@ def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
         assert runner0.iteration < runner.iteration
         unrefined.append(e0)
     assert np.mean(refined) < 0.5 * np.mean(unrefined), (refined, unrefined)
+
+
+class _InlineExecutor:
+    """Runs each submitted call at once in the calling thread (the serial reference)."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+        future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+def test_features_on_the_second_core_change_nothing(compare_trial, monkeypatch):
+    """The focus-peak fit and e_I, L^T e run on a worker thread: the trial must be the same,
+    record for record, as with every call made serially."""
+    _, threaded = compare_trial
+    monkeypatch.setattr("core.servo._FEATURE_WORKER", _InlineExecutor())
+    serial = list(ServoRunner(scenario_config("paper-compare")).run())
+    assert len(serial) == len(threaded)
+    for a, b in zip(serial, threaded):
+        assert (a.v, a.error_um_deg, a.eI_per_pixel, a.G_per_pixel) == (b.v, b.error_um_deg, b.eI_per_pixel, b.G_per_pixel)
+
+
+def test_the_intensity_error_is_against_the_reference_of_its_own_iteration():
+    """e_I is computed speculatively before G's sigma may rebuild the defocus-aware reference;
+    after a rebuild it must be recomputed, so every record's e_I is against the reference the
+    iteration ended with."""
+    runner = ServoRunner(scenario_config("paper-compare", max_iterations=20))
+    rebuilds = 0
+    while not runner.done:
+        version = runner.photometric.reference_version
+        rec = runner.step()
+        rebuilds += runner.photometric.reference_version != version
+        e = runner.photometric.error(runner.last_image)
+        assert rec.eI_per_pixel == pytest.approx(float(e @ e) / e.size, rel=1e-6)
+    assert rebuilds >= 5  # the approach from 2 mm defocus rebuilds the reference often
