@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Iterator, Literal
 
@@ -31,9 +31,28 @@ Array = NDArray[np.float64]
 UM, DEG = 1e-6, math.pi / 180.0
 POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
-_FEATURE_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hvslab-features")
-"""The second core: e_I and L^T e are computed there while G is measured (OpenCV and numpy
-release the GIL). One worker shared by every runner; results do not depend on it."""
+
+
+class _InlineExecutor:
+    """Runs each submitted call at once, in the calling thread: the one-core loop."""
+
+    def submit(self, fn, *args) -> Future:
+        future: Future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+_SECOND_CORE = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hvslab-features")
+_FEATURE_WORKER: ThreadPoolExecutor | _InlineExecutor = _SECOND_CORE
+"""Where the loop's side work runs: the focus-peak fit during render, e_I and L^T e while G is
+measured (OpenCV and numpy release the GIL). One worker shared by every runner."""
+
+
+def use_second_core(enabled: bool) -> None:
+    """Run the side work on a worker thread (default) or inline, e.g. in a process that is
+    itself one of several single-threaded workers. Results are the same either way."""
+    global _FEATURE_WORKER
+    _FEATURE_WORKER = _SECOND_CORE if enabled else _InlineExecutor()
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import pytest
 from core.cli import UsageError, write_records
 from core.control import Gains
 from core.scenarios import offsets_from_um_deg, scenario_config
-from core.servo import IterationRecord, ServoRunner, TrialConfig
+from core.servo import IterationRecord, ServoRunner, TrialConfig, use_second_core
 from core.stage import UnreachablePose
 
 SMALL = dict(width_px=320, height_px=240)
@@ -288,22 +288,15 @@ def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     assert np.mean(refined) < 0.5 * np.mean(unrefined), (refined, unrefined)
 
 
-class _InlineExecutor:
-    """Runs each submitted call at once in the calling thread (the serial reference)."""
-
-    def submit(self, fn, *args):
-        from concurrent.futures import Future
-        future = Future()
-        future.set_result(fn(*args))
-        return future
-
-
-def test_features_on_the_second_core_change_nothing(compare_trial, monkeypatch):
+def test_features_on_the_second_core_change_nothing(compare_trial):
     """The focus-peak fit and e_I, L^T e run on a worker thread: the trial must be the same,
     record for record, as with every call made serially."""
     _, threaded = compare_trial
-    monkeypatch.setattr("core.servo._FEATURE_WORKER", _InlineExecutor())
-    serial = list(ServoRunner(scenario_config("paper-compare")).run())
+    use_second_core(False)
+    try:
+        serial = list(ServoRunner(scenario_config("paper-compare")).run())
+    finally:
+        use_second_core(True)
     assert len(serial) == len(threaded)
     for a, b in zip(serial, threaded):
         assert (a.v, a.error_um_deg, a.eI_per_pixel, a.G_per_pixel) == (b.v, b.error_um_deg, b.eI_per_pixel, b.G_per_pixel)
