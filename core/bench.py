@@ -23,13 +23,16 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     machine that filters out time stolen by other tenants. ``approach_total_ms`` and
     ``refine_total_ms`` split the total median at the start of the refinement phase (see
     :class:`core.servo.StopRule`): the approach has the blurred frames, the reference rebuilds
-    and the coarse-to-fine smoothing; the refinement is in focus.
+    and the coarse-to-fine smoothing; the refinement is in focus. ``cpu_steal_pct``: the share
+    of the machine's CPU time its hypervisor gave to others during the runs (None where the
+    kernel does not report it); above a few percent the figures are slowed by it.
     """
     if repeat < 1:
         raise ValueError("repeat must be >= 1")
     die = procedural_die()
     out: dict[str, dict[str, float | None]] = {}
     for w, h in SIZES:
+        before = cpu_times()
         runs = [_timed_trial(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
                              die, warmup) for _ in range(repeat)]
         if len({t.shape for t, _ in runs}) != 1:
@@ -42,6 +45,7 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
             "control_ms": float(np.median(c)), "total_ms": float(np.median(total)),
             "iterations": len(total), "repeat": repeat,
             "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
+            "cpu_steal_pct": steal_percent(before, cpu_times()),
         }
     return out
 
@@ -60,3 +64,23 @@ def _timed_trial(config, die, warmup: int) -> tuple[np.ndarray, np.ndarray]:
 def _median(values: np.ndarray) -> float | None:
     """Median, or None (JSON null) for a phase the trial never reached."""
     return float(np.median(values)) if values.size else None
+
+
+def cpu_times(stat: str = "/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) CPU time in clock ticks since boot from Linux's ``/proc/stat``, or None."""
+    try:
+        with open(stat) as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:]]
+    return ticks[7], sum(ticks[:8])  # user .. steal; guest time is already inside user
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Percentage of CPU time stolen between two :func:`cpu_times` readings."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])

@@ -190,6 +190,10 @@ def _ms(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
+def _pct(value: float | None) -> str:
+    return "not reported" if value is None else f"{value:.0f} %"
+
+
 def cmd_bench(args) -> int:
     from core.bench import iteration_benchmark
 
@@ -201,7 +205,8 @@ def cmd_bench(args) -> int:
             runs = "" if r["repeat"] == 1 else f", fastest of {r['repeat']} runs"
             print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
                   f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
-                  f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])})")
+                  f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
+                  f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
     return 0
 
 

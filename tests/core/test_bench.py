@@ -1,0 +1,34 @@
+"""Tests for core.bench's CPU-steal reading (the timing itself is a benchmark, not a test)."""
+
+from __future__ import annotations
+
+import pytest
+
+from core.bench import cpu_times, steal_percent
+
+
+def _stat(tmp_path, line: str):
+    path = tmp_path / "stat"
+    path.write_text(line + "\ncpu0 1 2 3 4 5 6 7 8 9 10\n")
+    return str(path)
+
+
+def test_cpu_times_reads_steal_and_the_total_of_the_first_eight_columns(tmp_path):
+    # user nice system idle iowait irq softirq steal guest guest_nice
+    assert cpu_times(_stat(tmp_path, "cpu  100 5 20 800 10 0 5 60 30 0")) == (60, 1000)
+
+
+@pytest.mark.parametrize("line", ["", "cpu 1 2 3", "intr 1 2 3 4 5 6 7 8 9"])
+def test_cpu_times_is_none_for_an_unknown_format(tmp_path, line):
+    assert cpu_times(_stat(tmp_path, line)) is None
+
+
+def test_cpu_times_is_none_without_the_file(tmp_path):
+    assert cpu_times(str(tmp_path / "missing")) is None
+
+
+def test_steal_percent():
+    assert steal_percent((10, 1000), (40, 1200)) == pytest.approx(15.0)
+    assert steal_percent(None, (40, 1200)) is None
+    assert steal_percent((10, 1000), None) is None
+    assert steal_percent((10, 1000), (10, 1000)) is None  # no time passed
