@@ -550,19 +550,30 @@ class FocusPeak:
     does not bias it. The fit needs samples on both sides of the peak, so while it drives z
     the loop adds a small alternating z dither (:attr:`dither_m`), as a focus wobble does.
     The dither is set in blur pixels (``dither_px``, sigma = m dZ by eq. 15), so it spans the
-    same part of the G peak whatever the microscope's depth of field.
+    same part of the G peak whatever the microscope's depth of field, and the larger it is the
+    steeper the part of the peak the samples see: the fit's std falls about as 1/dither.
+    But a z move also scales the image by dZ/Z, which the 5-DoF intensity law does not model:
+    the alternating dither shows up as an alternating tilt estimate, which the servo's
+    refinement phase (lam/8) averages out; see :attr:`core.servo.StopRule.focus_dither_px`.
+    ``max_dither_m`` caps it in metres (3.2 µm is 0.01 px at the frame corner at Z = 0.1 m);
+    with a deep depth of field a blur-pixel dither would otherwise tilt the die.
     """
 
     def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 20,
-                 sigma_max_px: float = 0.4, dither_px: float = 0.016):
+                 sigma_max_px: float = 0.4, dither_px: float = 0.128, max_dither_m: float = 3.2e-6):
         self.model, self.m = model, m_px_per_m
         self.window, self.sigma_max_px = window, sigma_max_px
-        self.dither_m = dither_px / m_px_per_m
-        """Half amplitude of the z dither (m): 0.4 µm at m = 40 px/mm."""
+        self.max_dither_m = max_dither_m
+        self.set_dither(dither_px)
         self._z: list[float] = []
         self._G: list[float] = []
         sig = np.linspace(0.0, 2.0 * sigma_max_px, 401)
         self._sig, self._ratio = sig, np.array([model.G(s) for s in sig]) / model.G0
+
+    def set_dither(self, dither_px: float) -> None:
+        """Half amplitude of the z dither in blur px (eq. 15), capped at ``max_dither_m``."""
+        self.dither_m = min(dither_px / self.m, self.max_dither_m)
+        """Half amplitude of the z dither (m): 3.2 µm at the default 0.128 px and m = 40 px/mm."""
 
     def clear(self) -> None:
         self._z.clear()

@@ -81,10 +81,23 @@ class StopRule:
     """Factor on lam while refining. At lam dt = 0.8 each step passes 80 % of one frame's noise
     to the pose; at 0.1 the pose averages ~20 frames. The focus-peak fit keeps the phase's
     samples too, so z is averaged alike."""
+    dither_px: float = 0.128
+    """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most that, see
+    :class:`core.features.FocusPeak`). The wider it is, the surer the fit of the peak (at
+    0.128 px about 4x surer than at 0.016 px), but its alternating image scaling needs the
+    refinement phase's lam/8 to average out of the tilt: with ``refine_iterations`` = 0 the
+    runner uses at most 0.016 px (see :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
         if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
             raise ValueError("refine_iterations must be >= 0 and refine_gain in (0, 1]")
+        if not (math.isfinite(self.dither_px) and 0 < self.dither_px <= 0.2):
+            raise ValueError("dither_px must be in (0, 0.2] px of blur")
+
+    @property
+    def focus_dither_px(self) -> float:
+        """The focus-peak dither the runner uses (px of blur)."""
+        return self.dither_px if self.refine_iterations > 0 else min(self.dither_px, 0.016)
 
 
 @dataclass(frozen=True)
@@ -245,7 +258,7 @@ class ServoRunner:
         if move_back:
             self.stage.move_to(here)
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
-        self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m)
+        self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px)
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined

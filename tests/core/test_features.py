@@ -14,6 +14,7 @@ from core.defocus import gaussian_blur
 from core.features import (
     DERIVATIVE_NOISE_GAIN,
     DefocusModel,
+    FocusPeak,
     FocusSide,
     GradientEnergyFeature,
     Intrinsics,
@@ -466,3 +467,69 @@ def test_set_blur_blurs_the_reference_and_widens_the_border(pair):
     f.set_blur(0.2)  # below 0.3 px counts as sharp
     assert f.blur_px == 0.0 and f.border == 10
     np.testing.assert_array_equal(f.error(desired), 0)
+
+
+# ----------------------------------------------------------------------------------------
+# FocusPeak
+# ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def smooth_model(smooth_random) -> DefocusModel:
+    return DefocusModel(smooth_random)
+
+
+@pytest.mark.parametrize("m, dither_m", [(40e3, 3.2e-6), (80e3, 1.6e-6), (20e3, 3.2e-6), (10e3, 3.2e-6)])
+def test_focus_peak_dither_is_in_blur_pixels_up_to_its_cap(smooth_model, m, dither_m):
+    assert FocusPeak(smooth_model, m).dither_m == pytest.approx(dither_m)
+
+
+def _dithered_samples(peak: FocusPeak, z0: float, n: int, noise: float, seed: int = 0):
+    """Samples as the servo takes them: alternating dither about a setpoint drifting onto z0."""
+    rng = np.random.default_rng(seed)
+    G0 = 50.0
+    for i in range(n):
+        z = z0 + 0.5 * peak.dither_m * np.exp(-i / 5) + peak.dither_m * (1 if i % 2 else -1)
+        G = G0 * peak.model.G(peak.m * abs(z - z0)) / peak.model.G0 + noise * rng.standard_normal()
+        peak.add(z, G, sigma_px=peak.m * abs(z - z0))
+
+
+def test_focus_peak_finds_a_noiseless_peak_to_its_grid(smooth_model):
+    peak = FocusPeak(smooth_model, M_PX_PER_M, window=20)
+    z0 = 1.234e-6
+    _dithered_samples(peak, z0, 20, noise=0.0)
+    est = peak.estimate(0.0)
+    assert est is not None
+    assert abs(est[0] - z0) <= 0.0004 / M_PX_PER_M  # the fine grid: 1/20 of 0.008 px
+    assert peak.estimate(0.0, peak.fit()) == est
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_focus_peak_error_is_within_its_std_under_noise(smooth_model, seed):
+    peak = FocusPeak(smooth_model, M_PX_PER_M, window=40)
+    z0 = -0.7e-6
+    _dithered_samples(peak, z0, 40, noise=0.02, seed=seed)
+    est = peak.estimate(0.02)
+    assert est is not None
+    z, std = est
+    assert 0 < std < peak.dither_m and abs(z - z0) <= 4 * std
+
+
+def test_a_wider_dither_places_the_peak_more_surely(smooth_model):
+    """The reason for a 0.128 px dither: the samples see a steeper part of the G peak."""
+    stds = []
+    for dither_px in (0.016, 0.128):
+        peak = FocusPeak(smooth_model, M_PX_PER_M, window=40, dither_px=dither_px)
+        _dithered_samples(peak, 0.0, 40, noise=0.02)
+        stds.append(peak.estimate(0.02)[1])
+    assert stds[1] < stds[0] / 4
+
+
+def test_focus_peak_waits_for_samples_on_both_sides(smooth_model):
+    peak = FocusPeak(smooth_model, M_PX_PER_M)
+    assert peak.estimate(0.0) is None  # no samples
+    for i in range(10):  # all above the peak: an extrapolation, not a fit
+        z = 2e-6 + 0.2e-6 * i
+        peak.add(z, 50.0 * smooth_model.G(M_PX_PER_M * z) / smooth_model.G0, M_PX_PER_M * z)
+    assert peak.estimate(0.0) is None
+    peak.add(1e-3, 1.0, sigma_px=40.0)  # far from focus: not kept
+    assert len(peak._z) == 10

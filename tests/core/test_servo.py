@@ -209,12 +209,29 @@ def test_trial_config_validation(kwargs):
         TrialConfig(**kwargs)
 
 
-@pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5)])
+@pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5),
+                                    dict(dither_px=0.0), dict(dither_px=0.3), dict(dither_px=math.nan)])
 def test_stop_rule_validation(kwargs):
     from core.servo import StopRule
 
     with pytest.raises(ValueError):
         StopRule(**kwargs)
+
+
+def test_the_wide_focus_dither_needs_the_refinement_phase():
+    """0.128 px of dither while a refinement phase averages its image scaling; without one the
+    runner keeps the dither at 0.016 px (0.4 µm at the default m)."""
+    from dataclasses import replace
+
+    from core.servo import StopRule
+
+    assert StopRule().focus_dither_px == 0.128
+    assert StopRule(refine_iterations=0).focus_dither_px == 0.016
+    assert StopRule(refine_iterations=0, dither_px=0.01).focus_dither_px == 0.01
+    cfg = scenario_config("paper-compare", max_iterations=1)
+    assert ServoRunner(cfg).focus_peak.dither_m == pytest.approx(3.2e-6)
+    unrefined = replace(cfg, stop=replace(cfg.stop, refine_iterations=0))
+    assert ServoRunner(unrefined).focus_peak.dither_m == pytest.approx(0.4e-6)
 
 
 def test_trial_config_start_is_desired_plus_offset():
@@ -245,12 +262,12 @@ def test_hybrid_converges_to_an_off_home_target_from_the_wrong_focus_side_prior(
 
 
 def test_hybrid_converges_with_a_deeper_depth_of_field():
-    """m = 20 px/mm (twice the depth of field of the default): the focus-peak dither and the
-    z stop rule are set in blur pixels, so the hybrid still converges, with a z error that
-    grows as 1/m but stays within the paper's 0.17 µm x 2."""
+    """m = 20 px/mm (twice the depth of field of the default): the z stop rule is set in blur
+    pixels and the focus-peak dither in blur pixels up to its 3.2 µm cap, so the hybrid still
+    converges, within the paper's 0.17 µm x 2."""
     runner = ServoRunner(scenario_config("paper-compare", defocus_px_per_m=20e3))
     assert runner.microscope.config.optics.defocus_px_per_m == 20e3
-    assert runner.focus_peak.dither_m == pytest.approx(0.8e-6)
+    assert runner.focus_peak.dither_m == pytest.approx(3.2e-6)  # the cap: 0.128 px would be 6.4 µm
     list(runner.run())
     summary = runner.summary()
     assert summary["converged"], summary["stop_reason"]
