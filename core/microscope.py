@@ -14,6 +14,7 @@ the die point that pixel sees, so a tilted die blurs unevenly; an in-focus optic
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -95,6 +96,9 @@ class Illuminator(Protocol):
 
 
 NOISE_BANK_SIZE = 1 << 23
+UNEVEN_BLUR_TOLERANCE_GREY = 0.25
+"""A tilted die is blurred per pixel unless that changes no pixel by more than this (grey
+levels): half the 8-bit rounding step, a tenth of the sensor noise at mid grey."""
 
 
 def _noise_bank(seed: int) -> NDArray[np.float32]:
@@ -118,6 +122,9 @@ class SimulatedMicroscope:
         o = config.optics
         self.width, self.height = o.width_px, o.height_px
         self._texture = self._prefiltered_texture(die, o)
+        lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
+        self._max_laplacian = float(np.max(np.abs(lap))) * (o.pixel_m / die.texel_m) ** 2
+        """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
         px, py = die.pitch_m
         rows, cols = die.shape
         # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
@@ -195,7 +202,7 @@ class SimulatedMicroscope:
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())
-        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
+        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2) or self._uneven_blur_grey(lo, hi) < UNEVEN_BLUR_TOLERANCE_GREY:
             return gaussian_blur(sharp, 0.5 * (lo + hi))
         var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
         if hi < 0.7:
@@ -211,6 +218,16 @@ class SimulatedMicroscope:
             w = cv2.min(cv2.max(cv2.multiply(cv2.subtract(var_map, v0), 1.0 / (v1 - v0)), 0.0), 1.0)
             out = cv2.add(out, cv2.multiply(w, cv2.subtract(stack[k], stack[k - 1])))
         return out
+
+    def _uneven_blur_grey(self, lo: float, hi: float) -> float:
+        """Bound on the grey-level change that blurring per pixel (sigma from ``lo`` to ``hi``)
+        makes over one mean blur: below 0.7 px, I * f = I + (v / 2) Laplacian(I), so a pixel
+        moves by at most (hi^2 - lo^2) / 4 x max|Laplacian| in albedo, times the full scale."""
+        if hi >= 0.7:
+            return math.inf
+        s = self.config.sensor
+        full_scale = self.light_level * s.exposure_fill * s.full_well_e * s.grey_per_e
+        return 0.25 * (hi**2 - lo**2) * self._max_laplacian * full_scale
 
     def _pixel_map(self, grid: NDArray[np.float32]) -> NDArray[np.float32]:
         """Bilinear upsampling of a 13 x 17 grid of per-pixel values to the full frame."""

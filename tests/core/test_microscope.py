@@ -136,6 +136,42 @@ def test_tilted_die_blurs_unevenly(flat_microscope):
     assert left_right[0] == pytest.approx(left_right[1], rel=1e-6)
 
 
+def _per_pixel_small_blur(m, q):
+    """The per-pixel small-blur render (I + v/2 Laplacian I, v from the 13 x 17 sigma grid)."""
+    import cv2
+
+    T = m.die_in_camera(q)
+    sharp = m.sharp_albedo(T)
+    var_grid = (m.defocus_sigma(T, m._grid).reshape(13, 17) ** 2).astype(np.float32)
+    lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
+    return sharp + m._pixel_map(0.5 * var_grid) * lap
+
+
+@pytest.mark.parametrize("z_um, rx_deg", [(3.2, 0.003), (3.2, 0.01), (1.0, 0.02), (-3.2, 0.005), (3.2, 0.03)])
+def test_a_barely_tilted_die_is_blurred_uniformly_within_the_tolerance(textured, z_um, rx_deg):
+    """Where the uneven part of the blur changes no pixel by more than 0.25 grey, one mean blur
+    is used; the bound holds against the per-pixel render."""
+    from core.microscope import UNEVEN_BLUR_TOLERANCE_GREY
+
+    q = _pose(z=z_um * 1e-6, rx=np.deg2rad(rx_deg))
+    T = textured.die_in_camera(q)
+    s = textured.defocus_sigma(T, textured._grid)
+    bound = textured._uneven_blur_grey(float(s.min()), float(s.max()))
+    diff = np.abs(textured.defocused_albedo(T) - _per_pixel_small_blur(textured, q)).max() * GREY_AT_UNIT_ALBEDO
+    if bound < UNEVEN_BLUR_TOLERANCE_GREY:
+        assert diff <= bound + 1e-3
+    else:
+        assert diff < 1e-4  # the per-pixel path itself
+
+
+def test_a_tilted_die_near_focus_is_blurred_per_pixel(textured):
+    q = _pose(z=3.2e-6, rx=np.deg2rad(0.1))
+    T = textured.die_in_camera(q)
+    s = textured.defocus_sigma(T, textured._grid)
+    assert textured._uneven_blur_grey(float(s.min()), float(s.max())) > 0.25
+    np.testing.assert_allclose(textured.defocused_albedo(T), _per_pixel_small_blur(textured, q), atol=1e-6)
+
+
 def test_tilted_die_image_is_sharp_on_the_tilt_axis_only(textured):
     """Band gradient energy of a 5-degree rx tilt against the flat die (noise off)."""
     def band_energy(img):
