@@ -563,17 +563,12 @@ class FocusPeak:
                  sigma_max_px: float = 0.4, dither_px: float = 0.128, max_dither_m: float = 3.2e-6):
         self.model, self.m = model, m_px_per_m
         self.window, self.sigma_max_px = window, sigma_max_px
-        self.max_dither_m = max_dither_m
-        self.set_dither(dither_px)
+        self.dither_m = min(dither_px / m_px_per_m, max_dither_m)
+        """Half amplitude of the z dither (m): 3.2 µm at the default 0.128 px and m = 40 px/mm."""
         self._z: list[float] = []
         self._G: list[float] = []
         sig = np.linspace(0.0, 2.0 * sigma_max_px, 401)
         self._sig, self._ratio = sig, np.array([model.G(s) for s in sig]) / model.G0
-
-    def set_dither(self, dither_px: float) -> None:
-        """Half amplitude of the z dither in blur px (eq. 15), capped at ``max_dither_m``."""
-        self.dither_m = min(dither_px / self.m, self.max_dither_m)
-        """Half amplitude of the z dither (m): 3.2 µm at the default 0.128 px and m = 40 px/mm."""
 
     def clear(self) -> None:
         self._z.clear()
@@ -600,20 +595,10 @@ class FocusPeak:
     def estimate(self, noise_G: float) -> tuple[float, float] | None:
         """(z0, std) in metres, or None while the samples cannot place the peak.
 
-        The std comes from the curvature of the fit residual, scaled by the larger of the
-        sensor noise ``noise_G`` and the misfit.
-        """
-        fit = self.fit()
-        if fit is None:
-            return None
-        z0, curv, misfit = fit
-        return z0, float(np.sqrt(2.0 * max(noise_G**2, misfit) / curv))
-
-    def fit(self) -> tuple[float, float, float] | None:
-        """(z0 in metres, curvature of the residual in G^2 / m^2, misfit per dof), or None.
-
         z0 is found on a grid of 0.008 px of blur around the samples (0.2 µm at m = 40 px/mm),
-        refined to a twentieth of that; the peak height a is solved in closed form for each z0.
+        refined to a twentieth of that; the peak height a is solved in
+        closed form for each z0. The std comes from the curvature of the fit residual, scaled by
+        the larger of the sensor noise and the misfit.
         """
         if len(self._z) < 6:
             return None
@@ -634,4 +619,5 @@ class FocusPeak:
         z0 = grid[i]
         if min(np.sum(z < z0), np.sum(z > z0)) < 2:
             return None  # an extrapolated peak: wait for samples on both sides
-        return float(z0), float(curv), float(sse[i] / max(len(z) - 2, 1))
+        misfit = sse[i] / max(len(z) - 2, 1)
+        return float(z0), float(np.sqrt(2.0 * max(noise_G**2, misfit) / curv))

@@ -30,6 +30,8 @@ Array = NDArray[np.float64]
 UM, DEG = 1e-6, math.pi / 180.0
 POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
+UNREFINED_DITHER_PX = 0.016
+"""Focus-peak dither (px of blur) without a refinement phase: 0.4 µm at m = 40 px/mm."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,7 @@ class StopRule:
     :class:`core.features.FocusPeak`). The wider it is, the surer the fit of the peak (at
     0.128 px about 4x surer than at 0.016 px), but its alternating image scaling needs the
     refinement phase's lam/8 to average out of the tilt: with ``refine_iterations`` = 0 the
-    runner uses at most 0.016 px (see :attr:`focus_dither_px`)."""
+    runner uses at most :data:`UNREFINED_DITHER_PX` (see :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
         if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
@@ -74,7 +76,7 @@ class StopRule:
     @property
     def focus_dither_px(self) -> float:
         """The focus-peak dither the runner uses (px of blur)."""
-        return self.dither_px if self.refine_iterations > 0 else min(self.dither_px, 0.016)
+        return self.dither_px if self.refine_iterations > 0 else min(self.dither_px, UNREFINED_DITHER_PX)
 
 
 @dataclass(frozen=True)
@@ -321,7 +323,8 @@ class ServoRunner:
         meas = self.gradient.measure(image, side)
         if cfg.method == "hybrid" and cfg.defocus_aware:
             self.photometric.set_blur(meas.sigma_px, self._smoothing_px)
-        e, LtL, Lte = self._photometric_terms(image)
+        e = self.photometric.error(image)
+        LtL, Lte = self.photometric.normal_equations(image, e)
         eI = float(e @ e) / e.size
         t2 = time.perf_counter()
         noise_G = meas.noise
@@ -380,11 +383,6 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
-
-    def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array]:
-        """e_I (eq. 6) and the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``."""
-        e = self.photometric.error(image)
-        return (e, *self.photometric.normal_equations(image, e))
 
     @staticmethod
     def _aligned(remaining: Array) -> bool:
