@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--max-iter", type=_positive_int, default=150)
     b.add_argument("--repeat", type=_positive_int, default=1,
                    help="run the same seeded trial N times; each iteration keeps its fastest run")
+    b.add_argument("--one-core", action="store_true",
+                   help="run the loop's side work inline instead of on a worker thread (for comparison)")
 
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
@@ -196,8 +198,13 @@ def _pct(value: float | None) -> str:
 
 def cmd_bench(args) -> int:
     from core.bench import iteration_benchmark
+    from core.servo import use_second_core
 
-    result = iteration_benchmark(max_iterations=args.max_iter, repeat=args.repeat)
+    previous = use_second_core(not args.one_core)
+    try:
+        result = iteration_benchmark(max_iterations=args.max_iter, repeat=args.repeat)
+    finally:
+        use_second_core(previous)
     if args.json:
         print(json.dumps(result))
     else:

@@ -592,13 +592,25 @@ class FocusPeak:
         a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
         return np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
 
-    def estimate(self, noise_G: float) -> tuple[float, float] | None:
+    def estimate(self, noise_G: float, fit: tuple[float, float, float] | None | bool = False) -> tuple[float, float] | None:
         """(z0, std) in metres, or None while the samples cannot place the peak.
 
+        The std comes from the curvature of the fit residual, scaled by the larger of the
+        sensor noise ``noise_G`` and the misfit. ``fit``: :meth:`fit`'s result for the current
+        samples when it was computed ahead (the servo runs it on the other core during render).
+        """
+        if fit is False:
+            fit = self.fit()
+        if fit is None:
+            return None
+        z0, curv, misfit = fit
+        return z0, float(np.sqrt(2.0 * max(noise_G**2, misfit) / curv))
+
+    def fit(self) -> tuple[float, float, float] | None:
+        """(z0 in metres, curvature of the residual in G^2 / m^2, misfit per dof), or None.
+
         z0 is found on a grid of 0.008 px of blur around the samples (0.2 µm at m = 40 px/mm),
-        refined to a twentieth of that; the peak height a is solved in
-        closed form for each z0. The std comes from the curvature of the fit residual, scaled by
-        the larger of the sensor noise and the misfit.
+        refined to a twentieth of that; the peak height a is solved in closed form for each z0.
         """
         if len(self._z) < 6:
             return None
@@ -619,5 +631,4 @@ class FocusPeak:
         z0 = grid[i]
         if min(np.sum(z < z0), np.sum(z > z0)) < 2:
             return None  # an extrapolated peak: wait for samples on both sides
-        misfit = sse[i] / max(len(z) - 2, 1)
-        return float(z0), float(np.sqrt(2.0 * max(noise_G**2, misfit) / curv))
+        return float(z0), float(curv), float(sse[i] / max(len(z) - 2, 1))

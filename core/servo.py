@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Iterator, Literal
 
@@ -32,6 +33,31 @@ POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
 UNREFINED_DITHER_PX = 0.016
 """Focus-peak dither (px of blur) without a refinement phase: 0.4 µm at m = 40 px/mm."""
+
+
+class _InlineExecutor:
+    """Runs each submitted call at once, in the calling thread: the one-core loop."""
+
+    def submit(self, fn, *args) -> Future:
+        future: Future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+_SECOND_CORE = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hvslab-features")
+_FEATURE_WORKER: ThreadPoolExecutor | _InlineExecutor = _SECOND_CORE
+"""Where the loop's side work runs: the focus-peak fit during render, e_I and L^T e while G is
+measured (OpenCV and numpy release the GIL). One worker shared by every runner."""
+
+
+def use_second_core(enabled: bool) -> bool:
+    """Run the side work on a worker thread (default) or inline, e.g. in a process that is
+    itself one of several single-threaded workers. Results are the same either way.
+    Returns the previous setting."""
+    global _FEATURE_WORKER
+    previous = _FEATURE_WORKER is _SECOND_CORE
+    _FEATURE_WORKER = _SECOND_CORE if enabled else _InlineExecutor()
+    return previous
 
 
 @dataclass(frozen=True)
@@ -316,15 +342,22 @@ class ServoRunner:
                 self.set_light(level)
         t0 = time.perf_counter()
         hybrid = isinstance(self.law, HybridLaw)
+        # The focus-peak fit needs only past samples: it runs on the other core during render.
+        peak_fit = _FEATURE_WORKER.submit(self.focus_peak.fit) if hybrid else None
         q = self.stage.pose()
         image = self.microscope.render(q)
         t1 = time.perf_counter()
         side = self.focus_side.side
+        # Speculatively against the current reference, in parallel with G; recomputed below in
+        # the (approach-only) case where G's sigma makes set_blur rebuild the reference.
+        photometric = _FEATURE_WORKER.submit(self._photometric_terms, image)
         meas = self.gradient.measure(image, side)
+        e, LtL, Lte = photometric.result()
         if cfg.method == "hybrid" and cfg.defocus_aware:
+            version = self.photometric.reference_version
             self.photometric.set_blur(meas.sigma_px, self._smoothing_px)
-        e = self.photometric.error(image)
-        LtL, Lte = self.photometric.normal_equations(image, e)
+            if self.photometric.reference_version != version:
+                e, LtL, Lte = self._photometric_terms(image)
         eI = float(e @ e) / e.size
         t2 = time.perf_counter()
         noise_G = meas.noise
@@ -334,7 +367,7 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
         if hybrid:
-            peak = self.focus_peak.estimate(noise_G)
+            peak = self.focus_peak.estimate(noise_G, peak_fit.result())
             self._z_peak = None
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]
@@ -383,6 +416,11 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
+
+    def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array]:
+        """e_I (eq. 6) and the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``."""
+        e = self.photometric.error(image)
+        return (e, *self.photometric.normal_equations(image, e))
 
     @staticmethod
     def _aligned(remaining: Array) -> bool:

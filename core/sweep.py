@@ -50,7 +50,7 @@ import numpy as np
 
 from core.arguments import finite_number, whole_number
 from core.sample import DieSpec, procedural_die
-from core.servo import POSE_UNITS, ServoRunner, TrialConfig
+from core.servo import POSE_UNITS, ServoRunner, TrialConfig, use_second_core
 from core.stage import StageLimits, UnreachablePose
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -194,7 +194,8 @@ _THREADS_LIMITED = False
 
 
 def _limit_threads_in_worker() -> None:
-    """On a Dask worker, keep OpenCV to one thread (each worker runs one trial per thread)."""
+    """On a Dask worker, keep OpenCV and the servo loop to one thread (each worker runs one
+    trial per thread)."""
     global _THREADS_LIMITED
     if _THREADS_LIMITED:
         return
@@ -207,6 +208,7 @@ def _limit_threads_in_worker() -> None:
     import cv2
 
     cv2.setNumThreads(1)
+    use_second_core(False)
     _THREADS_LIMITED = True
 
 

@@ -165,8 +165,11 @@ def test_sweep_z_json():
 
 def test_bench_json_keys():
     """Not a timing test: the documented keys, and the refinement phase absent from a short trial."""
-    rc, out, err = _run(["bench", "--json", "--max-iter=12", "--repeat=2"])
+    from core import servo
+
+    rc, out, err = _run(["bench", "--json", "--max-iter=12", "--repeat=2", "--one-core"])
     assert rc == 0, err
+    assert servo._FEATURE_WORKER is servo._SECOND_CORE  # --one-core does not outlive the command
     result = json.loads(out.strip().splitlines()[-1])
     assert set(result) == {"659x494", "320x240"}
     for r in result.values():

@@ -12,7 +12,7 @@ import pytest
 from core.cli import UsageError, write_records
 from core.control import Gains
 from core.scenarios import offsets_from_um_deg, scenario_config
-from core.servo import IterationRecord, ServoRunner, TrialConfig
+from core.servo import IterationRecord, ServoRunner, TrialConfig, use_second_core
 from core.stage import UnreachablePose
 
 SMALL = dict(width_px=320, height_px=240)
@@ -305,9 +305,24 @@ def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     assert np.mean(refined) < 0.5 * np.mean(unrefined), (refined, unrefined)
 
 
+def test_features_on_the_second_core_change_nothing(compare_trial):
+    """The focus-peak fit and e_I, L^T e run on a worker thread: the trial must be the same,
+    record for record, as with every call made serially."""
+    _, threaded = compare_trial
+    assert use_second_core(False) is True
+    try:
+        serial = list(ServoRunner(scenario_config("paper-compare")).run())
+    finally:
+        assert use_second_core(True) is False
+    assert len(serial) == len(threaded)
+    for a, b in zip(serial, threaded):
+        assert (a.v, a.error_um_deg, a.eI_per_pixel, a.G_per_pixel) == (b.v, b.error_um_deg, b.eI_per_pixel, b.G_per_pixel)
+
+
 def test_the_intensity_error_is_against_the_reference_of_its_own_iteration():
-    """G's sigma may rebuild the defocus-aware reference (eq. 13) within an iteration: every
-    record's e_I must be against the reference that iteration ended with."""
+    """e_I is computed speculatively before G's sigma may rebuild the defocus-aware reference;
+    after a rebuild it must be recomputed, so every record's e_I is against the reference the
+    iteration ended with."""
     runner = ServoRunner(scenario_config("paper-compare", max_iterations=20))
     rebuilds = 0
     while not runner.done:
