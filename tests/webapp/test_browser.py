@@ -42,7 +42,7 @@ if _WHY is not None:
         pytest.fail(f"browser tests cannot run under CI: {_WHY}", pytrace=False)
     pytest.skip(_WHY, allow_module_level=True)
 
-from playwright.sync_api import Page, sync_playwright  # noqa: E402
+from playwright.sync_api import Error as PlaywrightError, Page, sync_playwright  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +215,13 @@ def test_light_step_now_during_a_trial_and_it_still_converges(lab_app, page):
 
 def save_screenshot(page: Page, iteration: int) -> None:
     wait_shown_iteration(page, lambda n: n == iteration)
-    page.locator("strong", has_text=ITERATION).first.scroll_into_view_if_needed()
+    for attempt in range(5):
+        try:  # the status line is re-rendered now and then: a stale element is looked up again
+            page.locator("strong", has_text=ITERATION).first.scroll_into_view_if_needed(timeout=5000)
+            break
+        except PlaywrightError as exc:
+            if "not attached" not in str(exc) or attempt == 4:
+                raise
     close_notifications(page)
     time.sleep(1.5)  # the plots' last throttled update, the 3D view's last frame
     SCREENSHOT.parent.mkdir(exist_ok=True)
