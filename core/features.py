@@ -592,15 +592,17 @@ class FocusPeak:
         a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
         return np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
 
-    def estimate(self, noise_G: float, fit: tuple[float, float, float] | None | bool = False) -> tuple[float, float] | None:
-        """(z0, std) in metres, or None while the samples cannot place the peak.
+    def estimate(self, noise_G: float) -> tuple[float, float] | None:
+        """(z0, std) in metres, or None while the samples cannot place the peak."""
+        return self.with_std(self.fit(), noise_G)
+
+    @staticmethod
+    def with_std(fit: tuple[float, float, float] | None, noise_G: float) -> tuple[float, float] | None:
+        """(z0, std) from a :meth:`fit` result (the servo computes that ahead, during render).
 
         The std comes from the curvature of the fit residual, scaled by the larger of the
-        sensor noise ``noise_G`` and the misfit. ``fit``: :meth:`fit`'s result for the current
-        samples when it was computed ahead (the servo runs it on the other core during render).
+        sensor noise ``noise_G`` and the misfit.
         """
-        if fit is False:
-            fit = self.fit()
         if fit is None:
             return None
         z0, curv, misfit = fit

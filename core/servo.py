@@ -367,7 +367,7 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
         if hybrid:
-            peak = self.focus_peak.estimate(noise_G, peak_fit.result())
+            peak = FocusPeak.with_std(peak_fit.result(), noise_G)
             self._z_peak = None
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]

@@ -500,7 +500,7 @@ def test_focus_peak_finds_a_noiseless_peak_to_its_grid(smooth_model):
     est = peak.estimate(0.0)
     assert est is not None
     assert abs(est[0] - z0) <= 0.0004 / M_PX_PER_M  # the fine grid: 1/20 of 0.008 px
-    assert peak.estimate(0.0, peak.fit()) == est
+    assert FocusPeak.with_std(peak.fit(), 0.0) == est
 
 
 @pytest.mark.parametrize("seed", range(4))
