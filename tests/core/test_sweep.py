@@ -184,6 +184,11 @@ def test_interrupted_then_resumed_equals_uninterrupted(serial, specs, tmp_path):
     assert again.ran == 0 and _same(again.records, serial.records)
 
 
+def _finished_parts(parts: Path) -> list[Path]:
+    """Part files under their final names (pathlib's glob also matches a writer's ".tmp-*.json")."""
+    return [p for p in parts.glob("*.json") if not p.name.startswith(".tmp-")]
+
+
 def test_killed_sweep_loses_nothing_and_resumes_via_the_cli(serial, specs, tmp_path, capsys):
     """SIGKILL a serial sweep mid-way: every part on disk is complete; --resume finishes it."""
     out = tmp_path / "killed.parquet"
@@ -196,7 +201,7 @@ def test_killed_sweep_loses_nothing_and_resumes_via_the_cli(serial, specs, tmp_p
                             stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[2])
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(list(parts.glob("*.json"))) < 2 and proc.poll() is None:
+        while time.monotonic() < deadline and len(_finished_parts(parts)) < 2 and proc.poll() is None:
             time.sleep(0.05)
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -204,7 +209,7 @@ def test_killed_sweep_loses_nothing_and_resumes_via_the_cli(serial, specs, tmp_p
     assert proc.returncode == -signal.SIGKILL, "the sweep finished before it could be killed"
     done = S.read_parts(parts)
     assert 2 <= len(done) < len(expected)
-    assert all(json.loads(p.read_text()) for p in parts.glob("*.json"))  # no torn file
+    assert all(json.loads(p.read_text()) for p in _finished_parts(parts))  # no torn file
     assert S.main([*args, "--resume"]) == 0
     text = capsys.readouterr().out
     assert f"({len(done)} already done)" in text
