@@ -225,9 +225,13 @@ class SimulatedMicroscope:
         moves by at most (hi^2 - lo^2) / 4 x max|Laplacian| in albedo, times the full scale."""
         if hi >= 0.7:
             return math.inf
-        s = self.config.sensor
-        full_scale = self.light_level * s.exposure_fill * s.full_well_e * s.grey_per_e
+        full_scale = self._electrons_per_albedo() * self.config.sensor.grey_per_e
         return 0.25 * (hi**2 - lo**2) * self._max_laplacian * full_scale
+
+    def _electrons_per_albedo(self) -> float:
+        """Signal electrons of albedo 1 at the current light level."""
+        s = self.config.sensor
+        return self.light_level * s.exposure_fill * s.full_well_e
 
     def _pixel_map(self, grid: NDArray[np.float32]) -> NDArray[np.float32]:
         """Bilinear upsampling of a 13 x 17 grid of per-pixel values to the full frame."""
@@ -244,7 +248,7 @@ class SimulatedMicroscope:
     def expose(self, albedo: NDArray[np.float32]) -> NDArray[np.uint8]:
         """Light, shot + read noise and 8-bit quantisation of a reflectance image."""
         sensor = self.config.sensor
-        gain = self.light_level * sensor.exposure_fill * sensor.full_well_e
+        gain = self._electrons_per_albedo()
         ambient_e = self.ambient * sensor.full_well_e
         grey = float(sensor.grey_per_e)
         if self.noise_scale > 0:
