@@ -381,9 +381,11 @@ class ServoRunner:
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
-        if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0)):
+        if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
+                                    (out.remaining_std > self.gains.gate()) & (self._smoothing_px == 0)):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
-            # lowers G as defocus would, and would bias the focus-peak fit.
+            # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
+            # resolve are skipped, but not while the coarse-to-fine smoothing is what hides them.
             self.focus_peak.add(q[2], meas.G, meas.sigma_px)
         t3 = time.perf_counter()
         self.last_image = image
@@ -423,10 +425,13 @@ class ServoRunner:
         return (e, *self.photometric.normal_equations(image, e))
 
     @staticmethod
-    def _aligned(remaining: Array) -> bool:
+    def _aligned(remaining: Array, unresolved: NDArray[np.bool_]) -> bool:
         """The intensity axes' remaining-error estimates (averaged over 4 iterations to tame the
-        noise) are within 1 µm and 0.01° (view-centred twist axes)."""
-        return bool(np.all(np.abs(remaining[[0, 1]]) < 1e-6) and np.all(np.abs(remaining[3:]) < 0.01 * DEG))
+        noise) are within 1 µm and 0.01° (view-centred twist axes), ignoring the ``unresolved``
+        axes whose noise std is above the law's gate: with a far perspective centre rx, ry are
+        known to ~0.06° only, the law leaves them alone, and so slight a tilt does not bias G."""
+        tolerance = np.array([1e-6, 1e-6, np.inf, 0.01 * DEG, 0.01 * DEG, 0.01 * DEG])
+        return bool(np.all((np.abs(remaining) < tolerance) | unresolved))
 
     def _refine_scale(self, remaining: Array) -> None:
         """Coarse-to-fine: halve the smoothing once the estimated remaining image motion is

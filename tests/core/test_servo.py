@@ -276,6 +276,37 @@ def test_hybrid_converges_with_a_deeper_depth_of_field():
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
 
 
+def test_hybrid_converges_with_a_far_perspective_centre():
+    """Perspective centre 0.6 m above the focal plane, m = 6.5 px/mm: the image resolves rx, ry
+    to ~0.06° only (above the law's 0.05° gate), so the focus-peak samples' alignment test
+    skips them; a 0.01° test on them would never pass and z would never settle. G's peak is
+    flat at this depth of field, hence the µm-scale bound."""
+    from dataclasses import replace
+
+    from core.microscope import MicroscopeConfig, Optics, SimulatedMicroscope
+    from core.sample import procedural_die
+
+    config = scenario_config("paper-compare", defocus_px_per_m=6.5e3)
+    optics = replace(Optics(), projection_distance_m=0.6, defocus_px_per_m=6.5e3)
+    runner = ServoRunner(config, microscope=SimulatedMicroscope(procedural_die(), MicroscopeConfig(optics=optics)))
+    list(runner.run())
+    summary = runner.summary()
+    assert summary["converged"], summary["stop_reason"]
+    err = summary["final_error"]
+    assert abs(err["z_um"]) < 1.0 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+
+
+def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
+    deg = math.pi / 180
+    none, rx = np.zeros(6, bool), np.array([False, False, False, True, False, False])
+    tilt = np.array([0.0, 0.0, 0.0, 0.02 * deg, 0.0, 0.0])
+    assert not ServoRunner._aligned(tilt, none)  # a resolved 0.02° tilt would bias G
+    assert ServoRunner._aligned(tilt, rx)  # rx is below the image's resolution: not judged
+    assert not ServoRunner._aligned(tilt + np.array([2e-6, 0, 0, 0, 0, 0]), rx)
+    assert ServoRunner._aligned(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]), none)  # z is G's, not intensity's
+    assert ServoRunner._aligned(np.array([0.5e-6, -0.5e-6, 0.0, 0.005 * deg, 0.0, -0.005 * deg]), none)
+
+
 def _rotation_error_deg(config) -> tuple[float, ServoRunner]:
     runner = ServoRunner(config)
     list(runner.run())
