@@ -58,20 +58,23 @@ class Gains:
 
 def levenberg_marquardt_rate(H: Array, g: Array, lam: float, mu: float) -> Array:
     """Eq. 5: q_dot = -lam (H + mu diag(H))^-1 g with H = J^T J and g = J^T e."""
-    A = H + mu * np.diag(np.diag(H))
+    A = H.copy()
+    A.flat[:: len(H) + 1] *= 1.0 + mu
     return -lam * np.linalg.solve(A, g)
 
 
-def observable_axes(H: Array, noise_var: float, gate: Array) -> NDArray[np.bool_]:
+def observable_axes(H: Array, noise_var: float, gate: Array, H_inv: Array | None = None) -> NDArray[np.bool_]:
     """Axes whose estimate has a noise std below ``gate`` once the worse axes are held fixed.
 
     Drops the axis with the largest std / gate ratio and re-evaluates the rest, so an axis
     that is only ill-determined through its coupling to a dropped one (x through ry) stays.
+    ``H_inv``: H^-1 if the caller has it already (saves the first inversion).
     """
     keep = np.ones(len(gate), bool)
     while keep.any():
         idx = np.flatnonzero(keep)
-        std = np.sqrt(np.maximum(np.diag(_inverse(H[np.ix_(idx, idx)])) * noise_var, 0.0))
+        inv = H_inv if H_inv is not None and keep.all() else _inverse(H[np.ix_(idx, idx)])
+        std = np.sqrt(np.maximum(np.diag(inv) * noise_var, 0.0))
         ratio = std / gate[idx]
         worst = int(np.argmax(ratio))
         if ratio[worst] <= 1.0:
@@ -82,6 +85,8 @@ def observable_axes(H: Array, noise_var: float, gate: Array) -> NDArray[np.bool_
 
 def gated_rate(H: Array, g: Array, lam: float, mu: float, observable: NDArray[np.bool_]) -> Array:
     """Eq. 5 restricted to the ``observable`` axes; the others get zero rate."""
+    if observable.all():
+        return levenberg_marquardt_rate(H, g, lam, mu)
     q_dot = np.zeros(len(g))
     idx = np.flatnonzero(observable)
     if idx.size:
@@ -96,10 +101,11 @@ def saturate(rate: Array, max_rate: Array) -> Array:
     be huge and would then freeze the translation, so the two groups are scaled apart.
     """
     out = np.array(rate, float)
+    ratio = (np.abs(out) / max_rate).tolist()
     for group in (slice(0, 3), slice(3, 6)):
-        ratio = float(np.max(np.abs(out[group]) / max_rate[group]))
-        if ratio > 1.0:
-            out[group] /= ratio
+        worst = max(ratio[group])
+        if worst > 1.0:
+            out[group] /= worst
     return out
 
 
@@ -149,9 +155,10 @@ def _inverse(H: Array) -> Array:
         return np.linalg.pinv(H)
 
 
-def _gauss_newton_estimate(H: Array, g: Array, noise_var: float) -> tuple[Array, Array]:
+def _gauss_newton_estimate(H: Array, g: Array, noise_var: float) -> tuple[Array, Array, Array]:
+    """(H^-1 g, its noise std, H^-1)."""
     Hinv = _inverse(H)
-    return Hinv @ g, np.sqrt(np.maximum(np.diag(Hinv) * noise_var, 0.0))
+    return Hinv @ g, np.sqrt(np.maximum(np.diag(Hinv) * noise_var, 0.0)), Hinv
 
 
 class IntensityLaw:
@@ -163,8 +170,8 @@ class IntensityLaw:
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, iteration: int, noise_var: float) -> ControlOutput:
         gn = self.gains
         H, g = kin.normal_equations(LtL, Lte)
-        remaining, std = _gauss_newton_estimate(H, g, noise_var)
-        nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable_axes(H, noise_var, gn.gate()))
+        remaining, std, H_inv = _gauss_newton_estimate(H, g, noise_var)
+        nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable_axes(H, noise_var, gn.gate(), H_inv))
         return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std)
 
 
@@ -185,7 +192,7 @@ class HybridLaw:
         if not np.isfinite(z_offset_m):
             return 0.0
         limit = min(z_step_limit_m / self.gains.dt_s, self.max_rate[2])
-        return float(np.clip(-self.gains.lam_z * z_offset_m, -limit, limit))
+        return max(-limit, min(limit, -self.gains.lam_z * float(z_offset_m)))
 
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, z_offset_m: float,
                 z_step_limit_m: float, iteration: int, noise_var: float) -> ControlOutput:
@@ -194,9 +201,9 @@ class HybridLaw:
         H, g = kin.normal_equations(LtL, Lte)
         H5, g5 = H[np.ix_(ax, ax)], g[ax]
         remaining, std = np.zeros(6), np.zeros(6)
-        remaining[ax], std[ax] = _gauss_newton_estimate(H5, g5, noise_var)
+        remaining[ax], std[ax], H_inv = _gauss_newton_estimate(H5, g5, noise_var)
         nu = np.zeros(6)
-        nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), observable_axes(H5, noise_var, gn.gate()[ax]))
+        nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), observable_axes(H5, noise_var, gn.gate()[ax], H_inv))
         q_dot = saturate(kin.stage_rates(nu), self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)
         remaining[2] = z_offset_m if np.isfinite(z_offset_m) else 0.0

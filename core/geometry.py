@@ -12,6 +12,8 @@ Conventions (SI units throughout: metres, radians):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -34,8 +36,12 @@ def rot_z(a: float) -> Array:
 
 
 def rotation_from_angles(r: Array) -> Array:
-    """Fixed-axis XYZ rotation ``Rz(rz) Ry(ry) Rx(rx)`` (radians)."""
-    return rot_z(r[2]) @ rot_y(r[1]) @ rot_x(r[0])
+    """Fixed-axis XYZ rotation ``Rz(rz) Ry(ry) Rx(rx)`` (radians), multiplied out."""
+    cx, sx, cy, sy = math.cos(r[0]), math.sin(r[0]), math.cos(r[1]), math.sin(r[1])
+    cz, sz = math.cos(r[2]), math.sin(r[2])
+    return np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+                     [-sy, cy * sx, cy * cx]])
 
 
 def angles_from_rotation(R: Array) -> Array:
@@ -49,7 +55,7 @@ def angles_from_rotation(R: Array) -> Array:
 def angular_rate_matrix(r: Array) -> Array:
     """E(r) with ``w = E(r) @ dr/dt`` for ``R = Rz Ry Rx`` (w in the base frame)."""
     _, ry, rz = r
-    cz, sz, cy, sy = np.cos(rz), np.sin(rz), np.cos(ry), np.sin(ry)
+    cz, sz, cy, sy = math.cos(rz), math.sin(rz), math.cos(ry), math.sin(ry)
     return np.array([[cz * cy, -sz, 0.0], [sz * cy, cz, 0.0], [-sy, 0.0, 1.0]])
 
 

@@ -456,7 +456,8 @@ class ServoRunner:
             pass
 
     def _pivot_in_camera(self, q: Array) -> Array:
-        return (self.microscope.T_cF @ np.r_[np.asarray(self.stage.pivot, float) + q[:3], 1.0])[:3]
+        T = self.microscope.T_cF
+        return T[:3, :3] @ (np.asarray(self.stage.pivot, float) + q[:3]) + T[:3, 3]
 
     def _check_stop(self, out, eI: float) -> bool:
         """Converged when, over the last ``window`` iterations, the mean remaining-error estimate
