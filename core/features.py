@@ -611,19 +611,22 @@ class FocusPeak:
     def fit(self) -> tuple[float, float, float] | None:
         """(z0 in metres, curvature of the residual in G^2 / m^2, misfit per dof), or None.
 
-        z0 is found on a grid of 0.008 px of blur around the samples (0.2 µm at m = 40 px/mm),
-        refined to a twentieth of that; the peak height a is solved in closed form for each z0.
+        z0 is found on a grid of 0.032 px of blur around the samples (0.8 µm at m = 40 px/mm),
+        refined around the best point to 0.004 px and then to 0.0004 px (0.01 µm); the peak
+        height a is solved in closed form for each z0.
         """
         if len(self._z) < 6:
             return None
         z, G = np.asarray(self._z), np.asarray(self._G)
         reach = self.sigma_max_px / self.m
-        step = 0.008 / self.m
+        step = 0.032 / self.m
         coarse = np.arange(z.min() - reach, z.max() + reach, step)
-        i = int(np.argmin(self._misfit(z, G, coarse)))
-        grid = coarse[i] + step * np.arange(-1.5, 1.5 + 1e-9, 0.05)
-        sse = self._misfit(z, G, grid)
-        i = int(np.argmin(sse))
+        best = coarse[int(np.argmin(self._misfit(z, G, coarse)))]
+        for fraction in (0.125, 0.1):  # two refinements of the step: 0.004 px, then 0.0004 px
+            grid = best + step * np.arange(-1.5, 1.5 + 1e-9, fraction)
+            sse = self._misfit(z, G, grid)
+            i = int(np.argmin(sse))
+            best, step = grid[i], step * fraction
         if i in (0, len(grid) - 1) or grid[i] <= coarse[0] or grid[i] >= coarse[-1]:
             return None
         h = grid[1] - grid[0]
