@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from core.sample import procedural_die
@@ -26,6 +28,8 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     and the coarse-to-fine smoothing; the refinement is in focus. ``cpu_steal_pct``: the share
     of the machine's CPU time its hypervisor gave to others during the runs (None where the
     kernel does not report it); above a few percent the figures are slowed by it.
+    ``step_ms``: the median wall time of a whole :meth:`ServoRunner.step`, which adds the
+    simulated stage's move (reachability, leg lengths) and the record's true pose error.
     """
     if repeat < 1:
         raise ValueError("repeat must be >= 1")
@@ -37,12 +41,12 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
                              die, warmup) for _ in range(repeat)]
         if len({t.shape for t, _ in runs}) != 1:
             raise ValueError(f"the repeated {w}x{h} trials differ in length: not the same work")
-        times = np.min([t for t, _ in runs], axis=0)  # (iterations, 4): render, features, control, total
+        times = np.min([t for t, _ in runs], axis=0)  # (iterations, 5): render, features, control, total, step
         refining = runs[0][1]
-        r, f, c, total = times.T
+        r, f, c, total, step = times.T
         out[f"{w}x{h}"] = {
             "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
-            "control_ms": float(np.median(c)), "total_ms": float(np.median(total)),
+            "control_ms": float(np.median(c)), "total_ms": float(np.median(total)), "step_ms": float(np.median(step)),
             "iterations": len(total), "repeat": repeat,
             "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
             "cpu_steal_pct": steal_percent(before, cpu_times()),
@@ -51,14 +55,21 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
 
 
 def _timed_trial(config, die, warmup: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-iteration (render, features, control, total) ms after ``warmup``, and which iterations refine."""
+    """Per-iteration (render, features, control, total, whole step) ms after ``warmup``, and
+    which iterations refine."""
     runner = ServoRunner(config, die)
-    recs = list(runner.run())[warmup:]
+    recs, step_ms = [], []
+    while not runner.done:
+        t0 = time.perf_counter()
+        rec = runner.step()
+        step_ms.append((time.perf_counter() - t0) * 1e3)
+        recs.append(rec)
+    recs, step_ms = recs[warmup:], step_ms[warmup:]
     if not recs:
         raise ValueError(f"the {config.width_px}x{config.height_px} trial stopped before the benchmark could time it")
     t = np.array([(rec.render_ms, rec.features_ms, rec.control_ms) for rec in recs])
     refining = np.array([runner.refining_since is not None and rec.iteration >= runner.refining_since for rec in recs])
-    return np.column_stack([t, t.sum(axis=1)]), refining
+    return np.column_stack([t, t.sum(axis=1), step_ms]), refining
 
 
 def _median(values: np.ndarray) -> float | None:

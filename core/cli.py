@@ -212,6 +212,7 @@ def cmd_bench(args) -> int:
             runs = "" if r["repeat"] == 1 else f", fastest of {r['repeat']} runs"
             print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
                   f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
+                  f"whole step with the simulated stage {r['step_ms']:.2f} ms; "
                   f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
                   f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
     return 0

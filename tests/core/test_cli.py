@@ -174,5 +174,6 @@ def test_bench_json_keys():
     assert set(result) == {"659x494", "320x240"}
     for r in result.values():
         assert all(r[k] > 0 for k in ("render_ms", "features_ms", "control_ms", "total_ms", "approach_total_ms"))
+        assert r["step_ms"] > r["total_ms"]  # a whole step also moves the simulated stage
         assert r["refine_total_ms"] is None and r["iterations"] == 9 and r["repeat"] == 2
         assert r["cpu_steal_pct"] is None or 0.0 <= r["cpu_steal_pct"] <= 100.0
