@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
     t.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=None, metavar="PX_PER_MM",
                    help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field")
+    t.add_argument("--projection-distance", type=finite_number(0.0, strict=True), default=None, metavar="MM",
+                   help="the microscope's perspective centre above the focal plane in mm (default 100)")
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
 
@@ -127,6 +129,8 @@ def trial_config(args: argparse.Namespace):
         overrides["light_compensation"] = False
     if args.defocus_gain is not None:
         overrides["defocus_px_per_m"] = args.defocus_gain * 1e3
+    if args.projection_distance is not None:
+        overrides["projection_distance_m"] = args.projection_distance * 1e-3
     gains = {k: getattr(args, k) for k in ("lam", "lam_z", "mu") if getattr(args, k) is not None}
     if gains:
         overrides["gains"] = replace(Gains(), **gains)

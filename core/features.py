@@ -540,6 +540,11 @@ class FocusSide:
         return min(max(self.probe_m, min(0.1 * distance_m, 2 * self.probe_m)), distance_m)
 
 
+MAX_DITHER_SCALE = 3.2e-5
+"""Largest focus-peak dither as a fraction of the projection distance: the image scale change
+dZ / Z it makes, 0.01 px at the corner of a 659 x 494 frame."""
+
+
 class FocusPeak:
     """Where G peaks, from the recent (stage z, G) samples near focus.
 
@@ -555,7 +560,8 @@ class FocusPeak:
     But a z move also scales the image by dZ/Z, which the 5-DoF intensity law does not model:
     the alternating dither shows up as an alternating tilt estimate, which the servo's
     refinement phase (lam/8) averages out; see :attr:`core.servo.StopRule.focus_dither_px`.
-    ``max_dither_m`` caps it in metres (3.2 µm is 0.01 px at the frame corner at Z = 0.1 m);
+    ``max_dither_m`` caps it in metres: the runner passes :data:`MAX_DITHER_SCALE` times the
+    projection distance (3.2 µm at Z = 0.1 m, a 0.01 px scale change at the frame corner);
     with a deep depth of field a blur-pixel dither would otherwise tilt the die.
     """
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics
-from core.features import (FocusPeak, FocusSide, GradientEnergyFeature,
+from core.features import (MAX_DITHER_SCALE, FocusPeak, FocusSide, GradientEnergyFeature,
                            InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
@@ -33,6 +33,9 @@ POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
 UNREFINED_DITHER_PX = 0.016
 """Focus-peak dither (px of blur) without a refinement phase: 0.4 µm at m = 40 px/mm."""
+MIN_PROJECTION_DISTANCE_M, MAX_PROJECTION_DISTANCE_M = 0.02, 10.0
+"""Accepted perspective-centre distances: clear of the stage's 3 mm z travel, and up to a
+practically orthographic 10 m."""
 
 
 class _InlineExecutor:
@@ -128,6 +131,9 @@ class TrialConfig:
     desired_frames: int = 8
     defocus_px_per_m: float = Optics.defocus_px_per_m
     """m of eq. 15 for the simulated microscope: the depth of field (blur px per metre of defocus)."""
+    projection_distance_m: float | None = None
+    """The simulated microscope's perspective centre above the focal plane (m); None keeps the
+    microscope's own (0.1 m for the one :func:`build_microscope` makes)."""
     width_px: int = 659
     height_px: int = 494
     stop: StopRule = field(default_factory=StopRule)
@@ -151,6 +157,10 @@ class TrialConfig:
             raise ValueError("max iterations must be >= 1")
         if not (math.isfinite(self.defocus_px_per_m) and self.defocus_px_per_m > 0):
             raise ValueError("defocus gain m must be a finite number > 0")
+        d = self.projection_distance_m
+        if d is not None and not (math.isfinite(d) and MIN_PROJECTION_DISTANCE_M <= d <= MAX_PROJECTION_DISTANCE_M):
+            raise ValueError(f"projection distance must be {MIN_PROJECTION_DISTANCE_M * 1e3:g}-"
+                             f"{MAX_PROJECTION_DISTANCE_M * 1e3:g} mm, got {d * 1e3:g} mm")
         if self.width_px < 64 or self.height_px < 64:
             raise ValueError("image size must be at least 64x64")
 
@@ -193,6 +203,8 @@ def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMi
     die = die if die is not None else procedural_die()
     optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px,
                      defocus_px_per_m=config.defocus_px_per_m)
+    if config.projection_distance_m is not None:
+        optics = replace(optics, projection_distance_m=config.projection_distance_m)
     mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
                           light_level=config.light_level, seed=config.seed)
     return SimulatedMicroscope(die, mc)
@@ -218,6 +230,11 @@ class ServoRunner:
                 raise UnreachablePose(pose, f"{what} pose is outside the stage's reach: {why}")
         self.config = config
         m = self.microscope
+        d = config.projection_distance_m
+        if d is not None and m.config.optics.projection_distance_m != d:
+            # The camera's pose and intrinsics follow from it: a new microscope on the same die.
+            m = self.microscope = SimulatedMicroscope(m.die, replace(m.config, optics=replace(m.config.optics, projection_distance_m=d)),
+                                                      pivot_m=m.pivot_m)
         if m.config.optics.defocus_px_per_m != config.defocus_px_per_m:
             m.config = replace(m.config, optics=replace(m.config.optics, defocus_px_per_m=config.defocus_px_per_m))
         m.noise_scale = config.noise
@@ -263,7 +280,8 @@ class ServoRunner:
         if move_back:
             self.stage.move_to(here)
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
-        self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px)
+        self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
+                                    max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -203,6 +204,9 @@ def test_unreachable_start_is_refused():
     dict(height_px=10),
     dict(defocus_px_per_m=0.0),
     dict(defocus_px_per_m=math.nan),
+    dict(projection_distance_m=0.01),
+    dict(projection_distance_m=11.0),
+    dict(projection_distance_m=math.inf),
 ], ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
 def test_trial_config_validation(kwargs):
     with pytest.raises(ValueError):
@@ -277,23 +281,30 @@ def test_hybrid_converges_with_a_deeper_depth_of_field():
 
 
 def test_hybrid_converges_with_a_far_perspective_centre():
-    """Perspective centre 0.6 m above the focal plane, m = 6.5 px/mm: the image resolves rx, ry
+    """Perspective centre 0.6 m above the focal plane, m = 6.5 px/mm. The image resolves rx, ry
     to ~0.06° only (above the law's 0.05° gate), so the focus-peak samples' alignment test
-    skips them; a 0.01° test on them would never pass and z would never settle. G's peak is
-    flat at this depth of field, hence the µm-scale bound."""
-    from dataclasses import replace
-
-    from core.microscope import MicroscopeConfig, Optics, SimulatedMicroscope
-    from core.sample import procedural_die
-
-    config = scenario_config("paper-compare", defocus_px_per_m=6.5e3)
-    optics = replace(Optics(), projection_distance_m=0.6, defocus_px_per_m=6.5e3)
-    runner = ServoRunner(config, microscope=SimulatedMicroscope(procedural_die(), MicroscopeConfig(optics=optics)))
+    skips them (a 0.01° test on them would never pass and z would never settle), and the
+    dither's cap scales with the distance: 19.2 µm keeps the same 1e-5-scale image change as
+    3.2 µm at 0.1 m, and samples more of G's flat peak."""
+    config = scenario_config("paper-compare", defocus_px_per_m=6.5e3, projection_distance_m=0.6)
+    runner = ServoRunner(config)
+    assert runner.microscope.config.optics.projection_distance_m == 0.6
+    assert runner.focus_peak.dither_m == pytest.approx(19.2e-6)  # 0.128 px would be 19.7 µm
     list(runner.run())
     summary = runner.summary()
     assert summary["converged"], summary["stop_reason"]
     err = summary["final_error"]
-    assert abs(err["z_um"]) < 1.0 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+    assert abs(err["z_um"]) < 0.3 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
+
+
+def test_a_new_projection_distance_gives_a_new_microscope_on_the_same_die(small_runner):
+    die = small_runner.microscope.die
+    small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
+    m = small_runner.microscope
+    assert m.die is die and m.config.optics.projection_distance_m == 0.3
+    assert m.focus_depth_m == pytest.approx(0.3) and small_runner.intrinsics.depth_m == pytest.approx(0.3)
+    assert small_runner.focus_peak.dither_m == pytest.approx(min(0.128 / 40e3, 9.6e-6))
+    assert small_runner.step() is not None
 
 
 def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
