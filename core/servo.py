@@ -233,8 +233,8 @@ class ServoRunner:
         d = config.projection_distance_m
         if d is not None and m.config.optics.projection_distance_m != d:
             # The camera's pose and intrinsics follow from it: a new microscope on the same die.
-            m = self.microscope = SimulatedMicroscope(m.die, replace(m.config, optics=replace(m.config.optics, projection_distance_m=d)),
-                                                      pivot_m=m.pivot_m)
+            optics = replace(m.config.optics, projection_distance_m=d)
+            m = self.microscope = SimulatedMicroscope(m.die, replace(m.config, optics=optics), pivot_m=m.pivot_m)
         if m.config.optics.defocus_px_per_m != config.defocus_px_per_m:
             m.config = replace(m.config, optics=replace(m.config.optics, defocus_px_per_m=config.defocus_px_per_m))
         m.noise_scale = config.noise
