@@ -145,6 +145,8 @@ class ControlOutput:
     """Undamped Gauss-Newton estimate of the remaining error, view-centred twist axes (m, rad)."""
     remaining_std: Array
     """Noise-level standard deviation of ``remaining``: sqrt(noise_var diag(H^-1))."""
+    driven: NDArray[np.bool_]
+    """Axes (view-centred twist axes) the law drove; the others failed the observability gate."""
 
 
 def _inverse(H: Array) -> Array:
@@ -171,8 +173,9 @@ class IntensityLaw:
         gn = self.gains
         H, g = kin.normal_equations(LtL, Lte)
         remaining, std, H_inv = _gauss_newton_estimate(H, g, noise_var)
-        nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable_axes(H, noise_var, gn.gate(), H_inv))
-        return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std)
+        observable = observable_axes(H, noise_var, gn.gate(), H_inv)
+        nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable)
+        return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std, observable)
 
 
 class HybridLaw:
@@ -202,9 +205,10 @@ class HybridLaw:
         H5, g5 = H[np.ix_(ax, ax)], g[ax]
         remaining, std = np.zeros(6), np.zeros(6)
         remaining[ax], std[ax], H_inv = _gauss_newton_estimate(H5, g5, noise_var)
-        nu = np.zeros(6)
-        nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), observable_axes(H5, noise_var, gn.gate()[ax], H_inv))
+        nu, driven = np.zeros(6), np.ones(6, bool)  # z is G's (eq. 28), always driven
+        driven[ax] = observable_axes(H5, noise_var, gn.gate()[ax], H_inv)
+        nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), driven[ax])
         q_dot = saturate(kin.stage_rates(nu), self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)
         remaining[2] = z_offset_m if np.isfinite(z_offset_m) else 0.0
-        return ControlOutput(q_dot, remaining, std)
+        return ControlOutput(q_dot, remaining, std, driven)

@@ -90,11 +90,12 @@ class StopRule:
     to the pose; at 0.1 the pose averages ~20 frames. The focus-peak fit keeps the phase's
     samples too, so z is averaged alike."""
     dither_px: float = 0.128
-    """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most that, see
-    :class:`core.features.FocusPeak`). The wider it is, the surer the fit of the peak (at
-    0.128 px about 4x surer than at 0.016 px), but its alternating image scaling needs the
-    refinement phase's lam/8 to average out of the tilt: with ``refine_iterations`` = 0 the
-    runner uses at most :data:`UNREFINED_DITHER_PX` (see :attr:`focus_dither_px`)."""
+    """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most 3.2e-5 of the
+    projection distance, see :class:`core.features.FocusPeak`). The wider it is, the surer the
+    fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but its alternating image
+    scaling needs the refinement phase's lam/8 to average out of the tilt: with
+    ``refine_iterations`` = 0 the runner uses at most :data:`UNREFINED_DITHER_PX` (see
+    :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
         if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
@@ -400,7 +401,7 @@ class ServoRunner:
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
         if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
-                                    (out.remaining_std > self.gains.gate()) & (self._smoothing_px == 0)):
+                                    ~out.driven & (self._smoothing_px == 0)):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
             # resolve are skipped, but not while the coarse-to-fine smoothing is what hides them.
@@ -446,8 +447,8 @@ class ServoRunner:
     def _aligned(remaining: Array, unresolved: NDArray[np.bool_]) -> bool:
         """The intensity axes' remaining-error estimates (averaged over 4 iterations to tame the
         noise) are within 1 µm and 0.01° (view-centred twist axes), ignoring the ``unresolved``
-        axes whose noise std is above the law's gate: with a far perspective centre rx, ry are
-        known to ~0.06° only, the law leaves them alone, and so slight a tilt does not bias G."""
+        axes, those the law's observability gate left undriven: with a far perspective centre
+        rx, ry are known to ~0.06° only, and so slight a tilt does not bias G."""
         tolerance = np.array([1e-6, 1e-6, np.inf, 0.01 * DEG, 0.01 * DEG, 0.01 * DEG])
         return bool(np.all((np.abs(remaining) < tolerance) | unresolved))
 

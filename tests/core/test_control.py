@@ -268,6 +268,22 @@ def test_hybrid_law_ignores_the_vz_column_and_takes_z_from_G():
     np.testing.assert_allclose(np.delete(out.q_dot, 2), np.delete(base, 2), rtol=1e-9)
 
 
+def test_laws_report_the_axes_they_drove():
+    """``driven`` is the observability gate's verdict (eq. 5 runs on those axes only); the
+    hybrid's z is G's and always driven."""
+    kin, LtL, Lte = _law_inputs(2)
+    assert IntensityLaw(Gains(gate_translation_m=math.inf, gate_rotation_rad=math.inf), MAX_RATE).compute(
+        kin, LtL, Lte, 0, 1.0).driven.all()
+    tight = Gains(gate_translation_m=math.inf, gate_rotation_rad=1e-9)  # no rotation passes
+    out = IntensityLaw(tight, MAX_RATE).compute(kin, LtL, Lte, 0, 1.0)
+    np.testing.assert_array_equal(out.driven, [1, 1, 1, 0, 0, 0])
+    out = HybridLaw(tight, MAX_RATE).compute(kin, LtL, Lte, 30e-6, 1e-3, 0, 1.0)
+    np.testing.assert_array_equal(out.driven, [1, 1, 1, 0, 0, 0])
+    H, _ = kin.normal_equations(LtL, Lte)
+    ax = list(INTENSITY_AXES)
+    np.testing.assert_array_equal(out.driven[ax], observable_axes(H[np.ix_(ax, ax)], 1.0, tight.gate()[ax]))
+
+
 @pytest.mark.parametrize("offset, limit, expected", [
     (10e-6, 1.0, -20.0 * 10e-6),  # -lam_z dZ
     (-10e-6, 1.0, 20.0 * 10e-6),
