@@ -7,11 +7,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+DOWNSAMPLED_MIN_SIGMA_PX = 2.5
+"""Large blurs run on an image area-downsampled by the power of two f that keeps sigma / f at
+least this: the bilinear upsampling then moves no pixel by more than ~0.5 % of the image's
+range as the scene shifts against the downsampling grid (at 1.25 px it was ~3 %)."""
+
+
 def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
     """Gaussian blur of standard deviation ``sigma_px`` (eq. 14), cheap at every scale.
 
-    Below 0.7 px a 3-tap kernel of exactly that variance is used; large sigmas are blurred
-    on an area-downsampled image and upsampled bilinearly (the result is band-limited).
+    Below 0.7 px a 3-tap kernel of exactly that variance is used; sigmas of at least twice
+    :data:`DOWNSAMPLED_MIN_SIGMA_PX` are blurred on an area-downsampled image and upsampled
+    bilinearly (the result is band-limited).
     """
     return _gaussian_blur(image, sigma_px, {})
 
@@ -30,9 +37,9 @@ def _gaussian_blur(image: NDArray[np.float32], sigma_px: float,
         a = 0.5 * sigma_px**2
         k = np.array([a, 1.0 - 2.0 * a, a], np.float32)
         return cv2.sepFilter2D(image, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
-    if sigma_px <= 2.5:
+    f = 2 ** max(0, int(np.floor(np.log2(sigma_px / DOWNSAMPLED_MIN_SIGMA_PX))))
+    if f == 1:
         return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
-    f = 2 ** int(np.floor(np.log2(sigma_px / 1.25)))
     h, w = image.shape
     if f not in downsampled:
         downsampled[f] = cv2.resize(image, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)

@@ -101,6 +101,12 @@ UNEVEN_BLUR_TOLERANCE_GREY = 0.25
 levels): half the 8-bit rounding step, a tenth of the sensor noise at mid grey."""
 
 
+def blur_margin_px(sigma_px: float) -> int:
+    """Scene pixels needed beyond the view's edge to blur it by ``sigma_px``: the Gaussian's
+    4 sigma support, and 1 px for the 3-tap small-blur kernels."""
+    return int(math.ceil(4.0 * sigma_px)) + 1 if sigma_px > 1e-4 else 0
+
+
 def _noise_bank(seed: int) -> NDArray[np.float32]:
     return np.random.Generator(np.random.SFC64(seed)).standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
 
@@ -186,32 +192,41 @@ class SimulatedMicroscope:
         return bool(np.all(np.abs(ab[:, 0]) < s.width_m / 2) and np.all(np.abs(ab[:, 1]) < s.height_m / 2))
 
     # -- image formation -----------------------------------------------------------------
-    def sharp_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
-        """In-focus reflectance seen by each pixel (perspective warp of the texture)."""
+    def sharp_albedo(self, T_cD: NDArray[np.float64], margin_px: int = 0) -> NDArray[np.float32]:
+        """In-focus reflectance seen by each pixel (perspective warp of the texture), with
+        ``margin_px`` more pixels of the scene on every side of the view."""
         o = self.config.optics
-        tex_from_image = self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD))
+        shift = np.array([[1.0, 0.0, -margin_px], [0.0, 1.0, -margin_px], [0.0, 0.0, 1.0]])
+        tex_from_image = self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD)) @ shift
         return cv2.warpPerspective(
-            self._texture, tex_from_image, (o.width_px, o.height_px),
+            self._texture, tex_from_image, (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT, borderValue=o.background_albedo,
         )
 
     def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
-        """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation."""
-        sharp = self.sharp_albedo(T_cD)
+        """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation.
+
+        The scene is blurred beyond the view's edge (:func:`blur_margin_px`) and cropped, as a
+        lens blurs the light from outside the field into the edge pixels: mirroring the view at
+        its edge instead biases the image scale a blurred frame seems to have.
+        """
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())
+        margin = blur_margin_px(hi)
+        sharp = self.sharp_albedo(T_cD, margin)
+        view = (slice(margin, margin + self.height), slice(margin, margin + self.width))
         if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2) or self._uneven_blur_grey(lo, hi) < UNEVEN_BLUR_TOLERANCE_GREY:
-            return gaussian_blur(sharp, 0.5 * (lo + hi))
+            return gaussian_blur(sharp, 0.5 * (lo + hi))[view]
         var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
         if hi < 0.7:
             # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
-            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-            return cv2.add(sharp, cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
+            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)[view]
+            return cv2.add(sharp[view], cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
         var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
-        stack = gaussian_blurs(sharp, levels)
+        stack = [b[view] for b in gaussian_blurs(sharp, levels)]
         out = stack[0]
         for k in range(1, len(levels)):
             v0, v1 = levels[k - 1] ** 2, levels[k] ** 2

@@ -136,15 +136,31 @@ def test_tilted_die_blurs_unevenly(flat_microscope):
     assert left_right[0] == pytest.approx(left_right[1], rel=1e-6)
 
 
+@pytest.mark.parametrize("z_um", [100.0, 1000.0, 2800.0])
+def test_a_blurred_frame_sees_the_scene_beyond_its_edge(textured, z_um):
+    """The view equals the centre of a view 50 px larger on every side of the same scene, edge
+    pixels included, at 4, 40 and 112 px of blur: the lens blurs light from outside the field
+    into the edge (mirroring the view at its edge was up to 0.29 in albedo off at 40 px), and
+    the downsampled large blurs barely depend on where the scene falls on their grid."""
+    from core.servo import TrialConfig, build_microscope
+
+    big = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W + 100, height_px=SMALL_H + 100))
+    q = _pose(z=z_um * 1e-6, rz=0.01)
+    view = textured.defocused_albedo(textured.die_in_camera(q))
+    centre = big.defocused_albedo(big.die_in_camera(q))[50:-50, 50:-50]
+    assert np.abs(view - centre).max() < 0.005
+
+
 def _per_pixel_small_blur(m, q):
-    """The per-pixel small-blur render (I + v/2 Laplacian I, v from the 13 x 17 sigma grid)."""
+    """The per-pixel small-blur render (I + v/2 Laplacian I, v from the 13 x 17 sigma grid),
+    the Laplacian taken on the scene one pixel beyond the view."""
     import cv2
 
     T = m.die_in_camera(q)
-    sharp = m.sharp_albedo(T)
+    sharp = m.sharp_albedo(T, 1)
     var_grid = (m.defocus_sigma(T, m._grid).reshape(13, 17) ** 2).astype(np.float32)
-    lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-    return sharp + m._pixel_map(0.5 * var_grid) * lap
+    lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[1:-1, 1:-1]
+    return sharp[1:-1, 1:-1] + m._pixel_map(0.5 * var_grid) * lap
 
 
 @pytest.mark.parametrize("z_um, rx_deg", [(3.2, 0.003), (3.2, 0.01), (1.0, 0.02), (-3.2, 0.005), (3.2, 0.03)])

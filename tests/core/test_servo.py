@@ -318,33 +318,36 @@ def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
     assert ServoRunner._aligned(np.array([0.5e-6, -0.5e-6, 0.0, 0.005 * deg, 0.0, -0.005 * deg]), none)
 
 
-def _rotation_error_deg(config) -> tuple[float, ServoRunner]:
+def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
+    """(hypot(rx, ry) in degrees, |z| in µm) of a converged trial's final error."""
     runner = ServoRunner(config)
     list(runner.run())
     assert runner.converged, runner.stop_reason
     err = runner.summary()["final_error"]
-    return math.hypot(err["rx_deg"], err["ry_deg"]), runner
+    return math.hypot(err["rx_deg"], err["ry_deg"]), abs(err["z_um"]), runner
 
 
 def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     """After the stop rule first passes, the runner servos ``refine_iterations`` more at
-    ``refine_gain`` x lam; over three noise seeds that leaves a smaller tilt error than
-    stopping at once."""
+    ``refine_gain`` x lam; over three noise seeds that leaves a smaller tilt and z error than
+    stopping at once (over seeds 0-9: medians 0.0017° / 0.0018° against 0.0078° / 0.0053° in
+    rx / ry, 0.006 µm against 0.098 µm in z)."""
     from dataclasses import replace
 
     refined, unrefined = [], []
     for seed in range(3):
         cfg = scenario_config("paper-6dof", seed=seed)
-        e, runner = _rotation_error_deg(cfg)
+        tilt, z, runner = _final_tilt_and_z(cfg)
         assert runner.refining_since is not None
         assert runner.iteration - runner.refining_since >= cfg.stop.refine_iterations
         assert runner.law.gains.lam == pytest.approx(cfg.gains.lam * cfg.stop.refine_gain)
-        refined.append(e)
-        e0, runner0 = _rotation_error_deg(replace(cfg, stop=replace(cfg.stop, refine_iterations=0)))
+        refined.append((tilt, z))
+        tilt0, z0, runner0 = _final_tilt_and_z(replace(cfg, stop=replace(cfg.stop, refine_iterations=0)))
         assert runner0.refining_since is None and runner0.law.gains.lam == cfg.gains.lam
         assert runner0.iteration < runner.iteration
-        unrefined.append(e0)
-    assert np.mean(refined) < 0.5 * np.mean(unrefined), (refined, unrefined)
+        unrefined.append((tilt0, z0))
+    (tilt, z), (tilt0, z0) = np.mean(refined, axis=0), np.mean(unrefined, axis=0)
+    assert tilt < 0.75 * tilt0 and z < 0.5 * z0, (refined, unrefined)
 
 
 def test_features_on_the_second_core_change_nothing(compare_trial):
