@@ -103,10 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
 
-    from core import reproduce, sweep
+    from core import dof_study, reproduce, sweep
 
     reproduce.add_parser(sub)
     sweep.add_parser(sub)
+    dof_study.add_parser(sub)
     return p
 
 

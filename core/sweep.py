@@ -254,7 +254,7 @@ def parts_dir(out: Path) -> Path:
     return out.with_name(out.stem + ".parts")
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -276,7 +276,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def write_part(parts: Path, rec: dict) -> Path:
     path = parts / f"{rec['trial_id']}.json"
-    _atomic_write_bytes(path, (json.dumps(rec, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(rec, sort_keys=True) + "\n").encode())
     return path
 
 
@@ -375,6 +375,11 @@ class SweepResult:
     skipped: int
     elapsed_s: float
     out: Path
+
+    def report(self, *companions: Path) -> str:
+        """One line: how many trials ran, how long, and the files written."""
+        return (f"ran {self.ran} trials ({self.skipped} already done) in {self.elapsed_s:.0f} s; "
+                f"wrote {', '.join([str(self.out), *(c.name for c in companions)])}")
 
 
 def sweep_metadata(specs: list[TrialSpec], tol_um: float, tol_deg: float) -> dict:
@@ -626,10 +631,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                    max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
     png, js = companion_paths(res.out)
     heatmap(png, res.records, args.success_um, args.success_deg)
-    _atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
+    atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
     print(format_summary(summary))
-    print(f"ran {res.ran} trials ({res.skipped} already done) in {res.elapsed_s:.0f} s; "
-          f"wrote {res.out}, {png.name}, {js.name}")
+    print(res.report(png, js))
     return 0
 
 
