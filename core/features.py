@@ -557,9 +557,10 @@ class FocusPeak:
     The dither is set in blur pixels (``dither_px``, sigma = m dZ by eq. 15), so it spans the
     same part of the G peak whatever the microscope's depth of field, and the larger it is the
     steeper the part of the peak the samples see: the fit's std falls about as 1/dither.
-    But a z move also scales the image by dZ/Z, which the 5-DoF intensity law does not model:
-    the alternating dither shows up as an alternating tilt estimate, which the servo's
-    refinement phase (lam/8) averages out; see :attr:`core.servo.StopRule.focus_dither_px`.
+    But a z move also scales the image by dZ/Z, outside the 5 axes the hybrid drives from
+    intensity: the hybrid law takes the known offset's share out of its 5-axis solve
+    (:meth:`core.control.HybridLaw.compute`, ``z_known_m``), and the servo's refinement phase
+    (lam/8) averages out what is left; see :attr:`core.servo.StopRule.focus_dither_px`.
     ``max_dither_m`` caps it in metres: the runner passes :data:`MAX_DITHER_SCALE` times the
     projection distance (3.2 µm at Z = 0.1 m, a 0.01 px scale change at the frame corner);
     with a deep depth of field a blur-pixel dither would otherwise tilt the die.

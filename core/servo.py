@@ -92,8 +92,9 @@ class StopRule:
     dither_px: float = 0.128
     """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most 3.2e-5 of the
     projection distance, see :class:`core.features.FocusPeak`). The wider it is, the surer the
-    fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but its alternating image
-    scaling needs the refinement phase's lam/8 to average out of the tilt: with
+    fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but what the hybrid law's
+    decoupling leaves of its alternating image scaling needs the refinement phase's lam/8 to
+    average out of the tilt: with
     ``refine_iterations`` = 0 the runner uses at most :data:`UNREFINED_DITHER_PX` (see
     :attr:`focus_dither_px`)."""
 
@@ -393,11 +394,13 @@ class ServoRunner:
                 dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
                 z_offset, self._z_std = q[2] - peak[0] - dither, peak[1]
                 z_limit = self.gains.lam_z * self.gains.dt_s * max(abs(z_offset), meas.distance_m)
+                z_known = q[2] - peak[0]
             else:
                 z_offset = meas.e_G / meas.L_G if meas.L_G != 0 else 0.0
+                z_known = None
                 self._z_std = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / self.gradient.m
                 z_limit = self.focus_side.step_limit(self.gains.lam_z * self.gains.dt_s * meas.distance_m)
-            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var)
+            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
         if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),

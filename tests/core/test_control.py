@@ -268,6 +268,21 @@ def test_hybrid_law_ignores_the_vz_column_and_takes_z_from_G():
     np.testing.assert_allclose(np.delete(out.q_dot, 2), np.delete(base, 2), rtol=1e-9)
 
 
+def test_hybrid_law_takes_a_known_z_offset_out_of_its_five_axes():
+    """An error made by a twist r (view-centred axes) with r_z = -(stage z - focus): told that
+    offset, the 5-axis estimate is r's own; not told, the image scaling leaks into x, y, tilts."""
+    kin, LtL, _ = _law_inputs(3)
+    H, _ = kin.normal_equations(LtL, np.zeros(6))
+    r = np.array([2e-6, -1e-6, -3e-6, 1e-5, -2e-5, 5e-6])
+    Lte = -np.linalg.solve(kin.T_f.T, H @ r)  # so that kin.normal_equations gives g = H r
+    law = HybridLaw(Gains(gate_translation_m=math.inf, gate_rotation_rad=math.inf), MAX_RATE)
+    ax = list(INTENSITY_AXES)
+    told = law.compute(kin, LtL, Lte, 0.0, 1e-3, 0, 1.0, z_known_m=-r[2])
+    np.testing.assert_allclose(told.remaining[ax], r[ax], rtol=1e-6, atol=1e-15)
+    blind = law.compute(kin, LtL, Lte, 0.0, 1e-3, 0, 1.0)
+    assert np.max(np.abs(blind.remaining[ax] - r[ax]) / np.abs(r[ax])) > 1e-3
+
+
 def test_laws_report_the_axes_they_drove():
     """``driven`` is the observability gate's verdict (eq. 5 runs on those axes only); the
     hybrid's z is G's and always driven."""
