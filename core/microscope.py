@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.defocus import gaussian_blur, gaussian_blurs
+from core.defocus import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
 from core.geometry import homogeneous, invert, platform_transform
 from core.sample import Die
 
@@ -101,6 +101,13 @@ UNEVEN_BLUR_TOLERANCE_GREY = 0.25
 levels): half the 8-bit rounding step, a tenth of the sensor noise at mid grey."""
 
 
+MIP_MIN_SIGMA_PX = 4 * DOWNSAMPLED_MIN_SIGMA_PX
+"""From this blur (px) on, frames are rendered from the texture's mip levels (see
+:meth:`SimulatedMicroscope.scene_blurs`)."""
+MIP_LEVELS = 8
+"""Mip levels kept: texels up to 256 of the original, enough for sigma < 1280 px at 2 texels per px."""
+
+
 def blur_margin_px(sigma_px: float) -> int:
     """Scene pixels needed beyond the view's edge to blur it by ``sigma_px``: the Gaussian's
     4 sigma support, and 1 px for the 3-tap small-blur kernels."""
@@ -128,6 +135,8 @@ class SimulatedMicroscope:
         o = config.optics
         self.width, self.height = o.width_px, o.height_px
         self._texture = self._prefiltered_texture(die, o)
+        self._texels_per_px = o.pixel_m / die.texel_m
+        self._mips = self._mip_levels(self._texture, self._texels_per_px, o.background_albedo)
         lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
         self._max_laplacian = float(np.max(np.abs(lap))) * (o.pixel_m / die.texel_m) ** 2
         """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
@@ -149,6 +158,25 @@ class SimulatedMicroscope:
         self._corners = np.array([[0, 0], [o.width_px - 1, 0], [0, o.height_px - 1], [o.width_px - 1, o.height_px - 1]], float)
         grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
+
+    @staticmethod
+    def _mip_levels(texture: NDArray[np.float32], texels_per_px: float, background: float,
+                    levels: int = MIP_LEVELS) -> list[NDArray[np.float32] | None] | None:
+        """Area-averaged copies of the texture, texel 2^k of the original at index k (k >= 1;
+        the texture padded with background to a multiple of 2^levels so every level halves
+        exactly), or None where the pixel is not 2, 4, 8 ... texels."""
+        if texels_per_px < 2 or not math.log2(texels_per_px).is_integer():
+            return None
+        step = 2**levels
+        h, w = texture.shape
+        padded = np.full((-(-h // step) * step, -(-w // step) * step), background, np.float32)
+        padded[:h, :w] = texture
+        mips: list[NDArray[np.float32] | None] = [None]
+        level = padded
+        for _ in range(levels):
+            level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            mips.append(level)
+        return mips
 
     @staticmethod
     def _prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
@@ -207,32 +235,81 @@ class SimulatedMicroscope:
     def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
         """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation.
 
-        The scene is blurred beyond the view's edge (:func:`blur_margin_px`) and cropped, as a
-        lens blurs the light from outside the field into the edge pixels: mirroring the view at
-        its edge instead biases the image scale a blurred frame seems to have.
+        The scene is blurred beyond the view's edge and cropped (:meth:`scene_blurs`), as a lens
+        blurs the light from outside the field into the edge pixels: mirroring the view at its
+        edge instead biases the image scale a blurred frame seems to have.
         """
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())
-        margin = blur_margin_px(hi)
-        sharp = self.sharp_albedo(T_cD, margin)
-        view = (slice(margin, margin + self.height), slice(margin, margin + self.width))
         if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2) or self._uneven_blur_grey(lo, hi) < UNEVEN_BLUR_TOLERANCE_GREY:
-            return gaussian_blur(sharp, 0.5 * (lo + hi))[view]
+            return self.scene_blurs(T_cD, [0.5 * (lo + hi)])[0]
         var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
         if hi < 0.7:
             # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
-            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)[view]
-            return cv2.add(sharp[view], cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
+            sharp = self.sharp_albedo(T_cD, 1)
+            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[1:-1, 1:-1]
+            return cv2.add(sharp[1:-1, 1:-1], cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
         var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
-        stack = [b[view] for b in gaussian_blurs(sharp, levels)]
+        stack = self.scene_blurs(T_cD, levels)
         out = stack[0]
         for k in range(1, len(levels)):
             v0, v1 = levels[k - 1] ** 2, levels[k] ** 2
             w = cv2.min(cv2.max(cv2.multiply(cv2.subtract(var_map, v0), 1.0 / (v1 - v0)), 0.0), 1.0)
             out = cv2.add(out, cv2.multiply(w, cv2.subtract(stack[k], stack[k - 1])))
         return out
+
+    def scene_blurs(self, T_cD: NDArray[np.float64], sigmas_px: list[float]) -> list[NDArray[np.float32]]:
+        """The view of the die at pose ``T_cD`` blurred by each Gaussian sigma (eq. 14, px).
+
+        Below :data:`MIP_MIN_SIGMA_PX` the scene is warped :func:`blur_margin_px` beyond the
+        view's edge at full resolution, blurred (:func:`core.defocus.gaussian_blurs`) and
+        cropped. From there on it is warped on a grid a quarter of the blur's downsampling
+        factor f fine, from the texture's mip level of that pitch, area-downsampled to f,
+        blurred there and upsampled onto the view: ten times cheaper at 2 mm of defocus, and
+        closer to the exact Gaussian than the full-resolution path (which averages no texels).
+        """
+        mip = [self._mips is not None and s >= MIP_MIN_SIGMA_PX for s in sigmas_px]
+        direct = [s for s, use_mip in zip(sigmas_px, mip) if not use_mip]
+        if direct:
+            margin = blur_margin_px(max(direct))
+            view = (slice(margin, margin + self.height), slice(margin, margin + self.width))
+            blurred = iter(gaussian_blurs(self.sharp_albedo(T_cD, margin), direct))
+        large = [s for s, use_mip in zip(sigmas_px, mip) if use_mip]
+        if large:  # one grid for them all, at the downsampling the smallest of them allows
+            f = 2 ** int(math.floor(math.log2(min(large) / DOWNSAMPLED_MIN_SIGMA_PX)))
+            coarse, margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
+        return [self._mip_blur(coarse, f, margin, s) if use_mip else next(blurred)[view]
+                for s, use_mip in zip(sigmas_px, mip)]
+
+    def _mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]:
+        """The scene on a grid of pitch f px reaching ``reach_px`` beyond the view (rounded
+        up to whole cells: the margin returned), area-averaged from a grid 4x finer warped
+        from the texture's mip level of that pitch."""
+        pitch = f // 4
+        margin = -(-(reach_px + 2 * f) // f) * f
+        gw, gh = (4 * -(-(n + 2 * margin) // f) for n in (self.width, self.height))
+        # grid pixel j's centre sits at view coordinate pitch j + (pitch - 1) / 2 - margin
+        grid_to_view = np.array([[pitch, 0.0, (pitch - 1) / 2 - margin],
+                                 [0.0, pitch, (pitch - 1) / 2 - margin], [0.0, 0.0, 1.0]])
+        k = int(round(math.log2(pitch * self._texels_per_px)))
+        s = 2.0**k  # mip texel i's centre sits at full texel (i + 0.5) s - 0.5
+        level_from_texture = np.array([[1 / s, 0.0, 0.5 / s - 0.5], [0.0, 1 / s, 0.5 / s - 0.5], [0.0, 0.0, 1.0]])
+        M = level_from_texture @ self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD)) @ grid_to_view
+        fine = cv2.warpPerspective(self._mips[k], M, (gw, gh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_CONSTANT,
+                                   borderValue=self.config.optics.background_albedo)
+        return cv2.resize(fine, (gw // 4, gh // 4), interpolation=cv2.INTER_AREA), margin
+
+    def _mip_blur(self, coarse: NDArray[np.float32], f: int, margin: int, sigma_px: float) -> NDArray[np.float32]:
+        """The view blurred by ``sigma_px`` from a :meth:`_mip_grid` grid of pitch ``f``."""
+        # The area steps and the bilinear upsampling add f^2 / 4 px^2 of variance, as in gaussian_blur.
+        coarse = cv2.GaussianBlur(coarse, (0, 0), math.sqrt((sigma_px / f) ** 2 - 0.25), borderType=cv2.BORDER_REFLECT)
+        # coarse pixel c's centre sits at view coordinate f c + (f - 1) / 2 - margin
+        c = (margin - (f - 1) / 2) / f
+        return cv2.warpAffine(coarse, np.array([[1 / f, 0.0, c], [0.0, 1 / f, c]]), (self.width, self.height),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
     def _uneven_blur_grey(self, lo: float, hi: float) -> float:
         """Bound on the grey-level change that blurring per pixel (sigma from ``lo`` to ``hi``)

@@ -151,6 +151,35 @@ def test_a_blurred_frame_sees_the_scene_beyond_its_edge(textured, z_um):
     assert np.abs(view - centre).max() < 0.005
 
 
+@pytest.mark.parametrize("z_um", [300.0, 1000.0, 2800.0])
+def test_large_blurs_from_the_mip_levels_match_the_exact_gaussian(textured, z_um):
+    """From 10 px of blur frames come from the texture's mip levels (a quarter-pitch grid,
+    area-averaged, blurred, upsampled): within 0.008 in albedo of the exact Gaussian of the
+    full-resolution scene at 12, 40 and 112 px."""
+    import cv2
+
+    from core.microscope import MIP_MIN_SIGMA_PX
+
+    q = _pose(z=z_um * 1e-6, rz=0.01)
+    T = textured.die_in_camera(q)
+    sigma = float(textured.defocus_sigma(T, CENTRE)[0])
+    assert sigma >= MIP_MIN_SIGMA_PX and textured._mips is not None
+    margin = int(4 * sigma) + 2
+    exact = cv2.GaussianBlur(textured.sharp_albedo(T, margin), (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    exact = exact[margin:margin + SMALL_H, margin:margin + SMALL_W]
+    assert np.abs(textured.defocused_albedo(T) - exact).max() < 0.008
+
+
+def test_a_texture_off_the_power_of_two_pitch_is_blurred_at_full_resolution(flat_die):
+    """The mip levels need 2, 4, 8 ... texels per pixel; otherwise every blur takes the
+    full-resolution path (the uniform die stays uniform at 20 px of blur, its edge 1.2 mm, 12
+    sigma, beyond the view's)."""
+    m = small_microscope(flat_die)
+    assert m._mips is None
+    img = m.defocused_albedo(m.die_in_camera(_pose(z=0.5e-3)))
+    np.testing.assert_allclose(img, 0.5, atol=1e-5)
+
+
 def _per_pixel_small_blur(m, q):
     """The per-pixel small-blur render (I + v/2 Laplacian I, v from the 13 x 17 sigma grid),
     the Laplacian taken on the scene one pixel beyond the view."""
