@@ -205,6 +205,10 @@ def evaluate_claims(results: dict) -> list[dict]:
          f"{g['peaks']} peak(s); maximum at z = {g['max_z_um']:.0f} µm (grid step {step_um:.0f} µm)"),
         ("Sec. IV-B", "the hybrid law converges from the paper-6dof start",
          b["converged"], f"{b['stop_reason']} after {b['iterations']} iterations"),
+        ("Sec. IV-C", "both laws converge from the paper-compare start (2 mm z, 2° rz)",
+         ch["converged"] and ci["converged"],
+         f"hybrid: {ch['stop_reason']} after {ch['iterations']} iterations; "
+         f"intensity-only: {ci['stop_reason']} after {ci['iterations']} iterations"),
         ("Sec. IV-C", "the hybrid law is more accurate on z than intensity-only",
          ch["converged"] and zh < zi, f"|z error| hybrid {zh:.3f} µm vs intensity-only {zi:.3f} µm"
                                       f" (hybrid {'converged' if ch['converged'] else 'did not converge'})"),
