@@ -212,6 +212,12 @@ def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMi
     return SimulatedMicroscope(die, mc)
 
 
+ALIGNED_SHIFT_M = 1e-6
+ALIGNED_ROTATION_RAD = 0.01 * DEG
+"""Focus-peak samples are kept while x, y are within ALIGNED_SHIFT_M and rz (and at least rx,
+ry, see :meth:`ServoRunner.aligned_tilt_rad`) within ALIGNED_ROTATION_RAD."""
+
+
 class ServoRunner:
     """Runs one trial; ``step()`` performs one iteration and returns its record."""
 
@@ -284,6 +290,7 @@ class ServoRunner:
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
+        self._aligned_tilt_rad = self.aligned_tilt_rad()
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
@@ -404,7 +411,7 @@ class ServoRunner:
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
         if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
-                                    ~out.driven & (self._smoothing_px == 0)):
+                                    ~out.driven & (self._smoothing_px == 0), self._aligned_tilt_rad):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
             # resolve are skipped, but not while the coarse-to-fine smoothing is what hides them.
@@ -447,13 +454,23 @@ class ServoRunner:
         return (e, *self.photometric.normal_equations(image, e))
 
     @staticmethod
-    def _aligned(remaining: Array, unresolved: NDArray[np.bool_]) -> bool:
+    def _aligned(remaining: Array, unresolved: NDArray[np.bool_], tilt_rad: float = ALIGNED_ROTATION_RAD) -> bool:
         """The intensity axes' remaining-error estimates (averaged over 4 iterations to tame the
-        noise) are within 1 µm and 0.01° (view-centred twist axes), ignoring the ``unresolved``
-        axes, those the law's observability gate left undriven: with a far perspective centre
-        rx, ry are known to ~0.06° only, and so slight a tilt does not bias G."""
-        tolerance = np.array([1e-6, 1e-6, np.inf, 0.01 * DEG, 0.01 * DEG, 0.01 * DEG])
+        noise) are within 1 µm, ``tilt_rad`` in rx, ry and 0.01° in rz (view-centred twist
+        axes), ignoring the ``unresolved`` axes, those the law's observability gate left
+        undriven: with a far perspective centre rx, ry are known to ~0.06° only, and so slight a
+        tilt does not bias G."""
+        tolerance = np.array([ALIGNED_SHIFT_M, ALIGNED_SHIFT_M, np.inf, tilt_rad, tilt_rad, ALIGNED_ROTATION_RAD])
         return bool(np.all((np.abs(remaining) < tolerance) | unresolved))
+
+    def aligned_tilt_rad(self) -> float:
+        """The rx, ry residual up to which focus-peak samples are kept (rad): a tilt theta
+        spreads the blur across the view by m theta h px (eq. 15, h the view's larger half
+        extent at the focal plane), which is kept to a quarter of the focus dither, and never
+        below 0.01°. At the defaults (0.128 px, 40 px/mm, h = 1.65 mm) that is 0.028°."""
+        o = self.microscope.config.optics
+        h_m = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
+        return max(ALIGNED_ROTATION_RAD, 0.25 * self.config.stop.focus_dither_px / (self.gradient.m * h_m))
 
     def _refine_scale(self, remaining: Array) -> None:
         """Coarse-to-fine: halve the smoothing once the estimated remaining image motion is

@@ -316,6 +316,25 @@ def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
     assert not ServoRunner._aligned(tilt + np.array([2e-6, 0, 0, 0, 0, 0]), rx)
     assert ServoRunner._aligned(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]), none)  # z is G's, not intensity's
     assert ServoRunner._aligned(np.array([0.5e-6, -0.5e-6, 0.0, 0.005 * deg, 0.0, -0.005 * deg]), none)
+    assert ServoRunner._aligned(tilt, none, tilt_rad=0.028 * deg)  # within a wider tilt tolerance
+    assert not ServoRunner._aligned(np.array([0, 0, 0, 0, 0, 0.02 * deg]), none, tilt_rad=0.028 * deg)  # rz keeps 0.01°
+
+
+def test_the_tilt_tolerance_keeps_the_blur_spread_to_a_quarter_of_the_dither(small_runner):
+    """m theta h = dither / 4 (eq. 15) at the tolerance, h the view's larger half extent (0.8 mm
+    at 320 x 240): 0.057° at 40 px/mm, four times that at 10 px/mm; never below 0.01°."""
+    from dataclasses import replace
+
+    o = small_runner.microscope.config.optics
+    h = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
+    theta = small_runner.aligned_tilt_rad()
+    assert small_runner.gradient.m * theta * h == pytest.approx(0.25 * small_runner.config.stop.focus_dither_px)
+    assert theta == pytest.approx(0.057 * math.pi / 180, rel=0.01)
+    small_runner.reset(replace(small_runner.config, defocus_px_per_m=10e3))
+    assert small_runner.aligned_tilt_rad() == pytest.approx(4 * theta)
+    unrefined = replace(small_runner.config, defocus_px_per_m=40e3, stop=replace(small_runner.config.stop, refine_iterations=0))
+    small_runner.reset(unrefined)  # the narrow dither: 0.016 px would give 0.0072°, below the floor
+    assert small_runner.aligned_tilt_rad() == pytest.approx(0.01 * math.pi / 180)
 
 
 def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
