@@ -465,12 +465,12 @@ class ServoRunner:
 
     def aligned_tilt_rad(self) -> float:
         """The rx, ry residual up to which focus-peak samples are kept (rad): a tilt theta
-        spreads the blur across the view by m theta h px (eq. 15, h the view's larger half
-        extent at the focal plane), which is kept to a quarter of the focus dither, and never
-        below 0.01°. At the defaults (0.128 px, 40 px/mm, h = 1.65 mm) that is 0.028°."""
+        spreads the die's depth across the view by theta h (h the view's larger half extent at
+        the focal plane), which is kept to a quarter of the focus dither in z, and never below
+        0.01°. At the defaults (3.2 µm, h = 1.65 mm) that is 0.028°."""
         o = self.microscope.config.optics
         h_m = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
-        return max(ALIGNED_ROTATION_RAD, 0.25 * self.config.stop.focus_dither_px / (self.gradient.m * h_m))
+        return max(ALIGNED_ROTATION_RAD, 0.25 * self.focus_peak.dither_m / h_m)
 
     def _refine_scale(self, remaining: Array) -> None:
         """Coarse-to-fine: halve the smoothing once the estimated remaining image motion is

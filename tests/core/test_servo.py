@@ -320,20 +320,24 @@ def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
     assert not ServoRunner._aligned(np.array([0, 0, 0, 0, 0, 0.02 * deg]), none, tilt_rad=0.028 * deg)  # rz keeps 0.01°
 
 
-def test_the_tilt_tolerance_keeps_the_blur_spread_to_a_quarter_of_the_dither(small_runner):
-    """m theta h = dither / 4 (eq. 15) at the tolerance, h the view's larger half extent (0.8 mm
-    at 320 x 240): 0.057° at 40 px/mm, four times that at 10 px/mm; never below 0.01°."""
+def test_the_tilt_tolerance_keeps_the_depth_spread_to_a_quarter_of_the_dither(small_runner):
+    """theta h = dither / 4 at the tolerance, h the view's larger half extent (0.8 mm at
+    320 x 240): 0.057° for the 3.2 µm dither at 40 px/mm and at 10 px/mm (capped at 3.2e-5 of
+    the 0.1 m projection distance), three times that at 0.3 m; never below 0.01°."""
     from dataclasses import replace
 
     o = small_runner.microscope.config.optics
     h = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
     theta = small_runner.aligned_tilt_rad()
-    assert small_runner.gradient.m * theta * h == pytest.approx(0.25 * small_runner.config.stop.focus_dither_px)
+    assert theta * h == pytest.approx(0.25 * small_runner.focus_peak.dither_m)
     assert theta == pytest.approx(0.057 * math.pi / 180, rel=0.01)
     small_runner.reset(replace(small_runner.config, defocus_px_per_m=10e3))
-    assert small_runner.aligned_tilt_rad() == pytest.approx(4 * theta)
-    unrefined = replace(small_runner.config, defocus_px_per_m=40e3, stop=replace(small_runner.config.stop, refine_iterations=0))
-    small_runner.reset(unrefined)  # the narrow dither: 0.016 px would give 0.0072°, below the floor
+    assert small_runner.aligned_tilt_rad() == pytest.approx(theta)
+    small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
+    assert small_runner.aligned_tilt_rad() == pytest.approx(3 * theta)
+    unrefined = replace(small_runner.config, defocus_px_per_m=40e3, projection_distance_m=0.1,
+                        stop=replace(small_runner.config.stop, refine_iterations=0))
+    small_runner.reset(unrefined)  # the narrow dither, 0.4 µm, would give 0.0072°: below the floor
     assert small_runner.aligned_tilt_rad() == pytest.approx(0.01 * math.pi / 180)
 
 
