@@ -353,7 +353,7 @@ def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
 def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     """After the stop rule first passes, the runner servos ``refine_iterations`` more at
     ``refine_gain`` x lam; over three noise seeds that leaves a smaller tilt and z error than
-    stopping at once (over seeds 0-9: medians 0.0023° / 0.0022° against 0.0064° / 0.0072° in
+    stopping at once (over seeds 0-9: medians 0.0011° / 0.0020° against 0.0064° / 0.0072° in
     rx / ry, 0.012 µm against 0.086 µm in z)."""
     from dataclasses import replace
 
