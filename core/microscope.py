@@ -105,7 +105,8 @@ MIP_MIN_SIGMA_PX = 4 * DOWNSAMPLED_MIN_SIGMA_PX
 """From this blur (px) on, frames are rendered from the texture's mip levels (see
 :meth:`SimulatedMicroscope.scene_blurs`)."""
 MIP_LEVELS = 8
-"""Mip levels kept: texels up to 256 of the original, enough for sigma < 1280 px at 2 texels per px."""
+"""Mip levels kept: texels up to 256 of the original; at 2 texels per px the grids reach a
+downsampling of 512 (sigma < 2560 px), and larger blurs keep that grid."""
 
 
 def blur_margin_px(sigma_px: float) -> int:
@@ -279,8 +280,9 @@ class SimulatedMicroscope:
         large = [s for s, use_mip in zip(sigmas_px, mip) if use_mip]
         if large:  # one grid for them all, at the downsampling the smallest of them allows
             f = 2 ** int(math.floor(math.log2(min(large) / DOWNSAMPLED_MIN_SIGMA_PX)))
-            coarse, margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
-        return [self._mip_blur(coarse, f, margin, s) if use_mip else next(blurred)[view]
+            f = min(f, int(4 * 2 ** (len(self._mips) - 1) / self._texels_per_px))  # the coarsest mip's pitch
+            coarse, grid_margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
+        return [self._mip_blur(coarse, f, grid_margin, s) if use_mip else next(blurred)[view]
                 for s, use_mip in zip(sigmas_px, mip)]
 
     def _mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]:

@@ -170,6 +170,17 @@ def test_large_blurs_from_the_mip_levels_match_the_exact_gaussian(textured, z_um
     assert np.abs(textured.defocused_albedo(T) - exact).max() < 0.008
 
 
+def test_a_blur_past_the_coarsest_mip_level_keeps_its_grid():
+    """3000 px of blur (a 1.2 px/µm defocus gain, 2.5 mm off focus) is rendered on the coarsest
+    mip grid: a smooth frame, no error."""
+    from core.servo import TrialConfig, build_microscope
+
+    m = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, defocus_px_per_m=1.2e6))
+    img = m.defocused_albedo(m.die_in_camera(_pose(z=2.5e-3)))
+    assert img.shape == (SMALL_H, SMALL_W) and np.all(np.isfinite(img))
+    assert np.ptp(img) < 0.01
+
+
 def test_a_texture_off_the_power_of_two_pitch_is_blurred_at_full_resolution(flat_die):
     """The mip levels need 2, 4, 8 ... texels per pixel; otherwise every blur takes the
     full-resolution path (the uniform die stays uniform at 20 px of blur, its edge 1.2 mm, 12
