@@ -65,11 +65,6 @@ class Microscope:
     def label(self) -> str:
         return f"m{self.m_px_per_mm:g}-d{self.distance_mm:g}"
 
-    @classmethod
-    def from_label(cls, label: str) -> "Microscope":
-        m, d = label.split("-d")
-        return cls(float(m[1:]), float(d))
-
 
 def parse_microscope(text: str) -> Microscope:
     """``M:D``: blur px per mm of defocus, projection distance in mm."""
@@ -166,7 +161,7 @@ def format_verdicts(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def verdict_map(path: Path, rows: list[dict]) -> None:
+def verdict_map(path: Path, rows: list[dict], microscopes: list[Microscope]) -> None:
     """One marker per microscope at (d, m), coloured by the verdicts that hold for every seed."""
     from matplotlib import colormaps
     from matplotlib.figure import Figure
@@ -178,7 +173,7 @@ def verdict_map(path: Path, rows: list[dict]) -> None:
     fig = Figure(figsize=(7.0, 4.8), dpi=110, layout="constrained")
     ax = fig.subplots()
     cmap = colormaps["RdYlGn"]
-    points = {label: Microscope.from_label(label) for label in by}
+    points = {mc.label: mc for mc in microscopes}
     for label, vs in by.items():
         m, d = points[label].m_px_per_mm, points[label].distance_mm
         held = {k: all(v[k] for v in vs) for k in ("ivb", "compare_both_converge", "compare", "far")}
@@ -188,8 +183,8 @@ def verdict_map(path: Path, rows: list[dict]) -> None:
         ax.annotate(text, (d, m), textcoords="offset points", xytext=(11, 0), ha="left", va="center", fontsize=7)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    for axis, values in ((ax.xaxis, [p.distance_mm for p in points.values()]),
-                         (ax.yaxis, [p.m_px_per_mm for p in points.values()])):
+    for axis, values in ((ax.xaxis, [mc.distance_mm for mc in microscopes]),
+                         (ax.yaxis, [mc.m_px_per_mm for mc in microscopes])):
         axis.set_ticks(sorted(set(values)), [f"{v:g}" for v in sorted(set(values))])
         axis.set_minor_formatter(NullFormatter())
     ax.margins(0.12)
@@ -221,7 +216,7 @@ def cmd_dof_study(args: argparse.Namespace) -> int:
     js, png = companion_paths(res.out)
     atomic_write_bytes(js, (json.dumps({"interaction": args.interaction, "max_iterations": args.max_iter,
                                          "ivb_bounds": IVB_BOUNDS, "verdicts": rows}, indent=1) + "\n").encode())
-    verdict_map(png, rows)
+    verdict_map(png, rows, microscopes)
     print(format_verdicts(rows))
     print(res.report(js, png))
     if args.json:

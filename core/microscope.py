@@ -139,7 +139,7 @@ class SimulatedMicroscope:
         self._texels_per_px = o.pixel_m / die.texel_m
         self._mips = self._mip_levels(self._texture, self._texels_per_px, o.background_albedo)
         lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-        self._max_laplacian = float(np.max(np.abs(lap))) * (o.pixel_m / die.texel_m) ** 2
+        self._max_laplacian = float(np.max(np.abs(lap))) * self._texels_per_px**2
         """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
         px, py = die.pitch_m
         rows, cols = die.shape
@@ -226,12 +226,15 @@ class SimulatedMicroscope:
         ``margin_px`` more pixels of the scene on every side of the view."""
         o = self.config.optics
         shift = np.array([[1.0, 0.0, -margin_px], [0.0, 1.0, -margin_px], [0.0, 0.0, 1.0]])
-        tex_from_image = self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD)) @ shift
         return cv2.warpPerspective(
-            self._texture, tex_from_image, (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
+            self._texture, self._texture_from_view(T_cD) @ shift, (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT, borderValue=o.background_albedo,
         )
+
+    def _texture_from_view(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Homography from view pixels (u, v) to texture (column, row) for die pose ``T_cD``."""
+        return self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD))
 
     def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
         """Sharp albedo blurred per pixel by sigma(Z) (eqs. 13-15), by variance interpolation.
@@ -298,8 +301,7 @@ class SimulatedMicroscope:
         k = int(round(math.log2(pitch * self._texels_per_px)))
         s = 2.0**k  # mip texel i's centre sits at full texel (i + 0.5) s - 0.5
         level_from_texture = np.array([[1 / s, 0.0, 0.5 / s - 0.5], [0.0, 1 / s, 0.5 / s - 0.5], [0.0, 0.0, 1.0]])
-        M = level_from_texture @ self._texture_from_die @ np.linalg.inv(self.image_from_die(T_cD)) @ grid_to_view
-        fine = cv2.warpPerspective(self._mips[k], M, (gw, gh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        fine = cv2.warpPerspective(self._mips[k], level_from_texture @ self._texture_from_view(T_cD) @ grid_to_view, (gw, gh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                    borderMode=cv2.BORDER_CONSTANT,
                                    borderValue=self.config.optics.background_albedo)
         return cv2.resize(fine, (gw // 4, gh // 4), interpolation=cv2.INTER_AREA), margin

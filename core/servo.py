@@ -94,9 +94,8 @@ class StopRule:
     projection distance, see :class:`core.features.FocusPeak`). The wider it is, the surer the
     fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but what the hybrid law's
     decoupling leaves of its alternating image scaling needs the refinement phase's lam/8 to
-    average out of the tilt: with
-    ``refine_iterations`` = 0 the runner uses at most :data:`UNREFINED_DITHER_PX` (see
-    :attr:`focus_dither_px`)."""
+    average out of the tilt: with ``refine_iterations`` = 0 the runner uses at most
+    :data:`UNREFINED_DITHER_PX` (see :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
         if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
@@ -290,7 +289,6 @@ class ServoRunner:
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
-        self._aligned_tilt_rad = self.aligned_tilt_rad()
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
@@ -411,7 +409,7 @@ class ServoRunner:
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
         if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
-                                    ~out.driven & (self._smoothing_px == 0), self._aligned_tilt_rad):
+                                    ~out.driven & (self._smoothing_px == 0), self.aligned_tilt_rad()):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
             # resolve are skipped, but not while the coarse-to-fine smoothing is what hides them.
