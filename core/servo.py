@@ -82,6 +82,10 @@ class StopRule:
     0.1 µm at m = 40 px/mm)."""
     divergence_ratio: float = 3.0
     divergence_window: int = 20
+    divergence_floor_grey2: float = 1.0
+    """The divergence test compares e_I^2 with ``divergence_ratio`` times its minimum, but never
+    with less than this (grey levels^2, an RMS of 1 grey level): with the sensor noise off the
+    minimum falls to the quantisation's ~0.2 and the focus dither alone would triple it."""
     refine_iterations: int = 24
     """Once the tests above first pass, keep servoing this many iterations at ``refine_gain``
     before declaring convergence (0 = stop at once)."""
@@ -259,6 +263,7 @@ class ServoRunner:
         self._best_eI = math.inf
         self._diverging_streak = 0
         self._prev_pred_dG = 0.0
+        self._setpoint: Array | None = None
         self.refining_since: int | None = None
         """Iteration at which the refinement phase began (None before; see StopRule)."""
         self.stage.move_to(np.asarray(config.desired, float))
@@ -431,13 +436,13 @@ class ServoRunner:
             if self.converged and self._z_peak is not None:
                 self._settle_on_peak(q)
             return rec
-        dt = self.gains.dt_s
-        setpoint = q + out.q_dot * dt
+        setpoint = self._command_base(q) + out.q_dot * self.gains.dt_s
         try:
             self.stage.move_to(setpoint)
         except UnreachablePose as exc:
             self._stop(f"stage refused the move: {exc}")
             return rec
+        self._setpoint = setpoint
         if not self.microscope.die_covers_view(self.stage.pose()):
             self._stop("diverged: the die is leaving the field of view")
             return rec
@@ -445,6 +450,16 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
+
+    def _command_base(self, q: Array) -> Array:
+        """Where the next setpoint starts: the last unrounded setpoint while the stage sits on its
+        rounding, so steps below the 1 nm / 1 µrad resolution accumulate instead of being rounded
+        away (a sub-µrad rz residual would otherwise stay for ever with the sensor noise off);
+        the measured pose once anything else has moved the stage."""
+        sp = self._setpoint
+        if sp is not None and np.all(np.abs(sp - q) <= np.asarray(self.stage.limits.resolution)):
+            return sp
+        return q
 
     def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array]:
         """e_I (eq. 6) and the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``."""
@@ -523,7 +538,7 @@ class ServoRunner:
         if self.photometric.reference_version != self._eI_reference:
             self._eI_reference, self._best_eI, self._diverging_streak = self.photometric.reference_version, math.inf, 0
         self._best_eI = min(self._best_eI, eI)
-        self._diverging_streak = self._diverging_streak + 1 if eI > rule.divergence_ratio * self._best_eI else 0
+        self._diverging_streak = self._diverging_streak + 1 if eI > rule.divergence_ratio * max(self._best_eI, rule.divergence_floor_grey2) else 0
         if self._diverging_streak >= rule.divergence_window:
             self._stop(f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
             return True

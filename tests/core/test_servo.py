@@ -13,7 +13,7 @@ import pytest
 from core.cli import UsageError, write_records
 from core.control import Gains
 from core.scenarios import offsets_from_um_deg, scenario_config
-from core.servo import IterationRecord, ServoRunner, TrialConfig, use_second_core
+from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig, use_second_core
 from core.stage import UnreachablePose
 
 SMALL = dict(width_px=320, height_px=240)
@@ -352,13 +352,14 @@ def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
 
 def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     """After the stop rule first passes, the runner servos ``refine_iterations`` more at
-    ``refine_gain`` x lam; over three noise seeds that leaves a smaller tilt and z error than
-    stopping at once (over seeds 0-9: medians 0.0011° / 0.0020° against 0.0064° / 0.0072° in
-    rx / ry, 0.012 µm against 0.086 µm in z)."""
+    ``refine_gain`` x lam; over five noise seeds that leaves a smaller tilt and z error than
+    stopping at once (over seeds 0-9: medians 0.0017° / 0.0018° against 0.0046° / 0.0046° in
+    rx / ry, 0.019 µm against 0.066 µm in z; where a single trial stops in the residual
+    wobble varies, so three seeds were too few)."""
     from dataclasses import replace
 
     refined, unrefined = [], []
-    for seed in range(3):
+    for seed in range(5):
         cfg = scenario_config("paper-6dof", seed=seed)
         tilt, z, runner = _final_tilt_and_z(cfg)
         assert runner.refining_since is not None
@@ -400,3 +401,32 @@ def test_the_intensity_error_is_against_the_reference_of_its_own_iteration():
         e = runner.photometric.error(runner.last_image)
         assert rec.eI_per_pixel == pytest.approx(float(e @ e) / e.size, rel=1e-6)
     assert rebuilds >= 5  # the approach from 2 mm defocus rebuilds the reference often
+
+
+def test_noiseless_images_converge_instead_of_tripping_the_divergence_test():
+    """With the sensor noise off, e_I^2 falls to the quantisation's ~0.2 grey^2 and the focus
+    dither alone triples it; the divergence test's floor (1 grey^2) must not call that diverging,
+    and steps below the stage resolution must accumulate so the last µrad of rz is servoed."""
+    runner = ServoRunner(TrialConfig(start_offset=NEAR, noise=0.0, max_iterations=150))
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    floorless = ServoRunner(scenario_config("paper-compare", noise=0.0, max_iterations=80,
+                                            stop=replace(StopRule(), divergence_floor_grey2=0.0)))
+    list(floorless.run())
+    assert floorless.stop_reason.startswith("diverged: the intensity error grew")
+
+
+def test_sub_resolution_steps_accumulate_in_the_setpoint(small_runner):
+    """A rate whose step is below the 1 µrad resolution still moves the stage after a few
+    iterations: the next setpoint starts from the unrounded one while the stage sits on it."""
+    r = small_runner
+    res = np.asarray(r.stage.limits.resolution)
+    q0 = r.stage.pose()
+    r._setpoint = None
+    for _ in range(4):
+        base = r._command_base(r.stage.pose())
+        r._setpoint = base + np.array([0, 0, 0, 0, 0, 0.3 * res[5]])
+        r.stage.move_to(r._setpoint)
+    assert r.stage.pose()[5] - q0[5] == pytest.approx(res[5], abs=1e-12)  # 1.2 µrad → one step
+    r.stage.move_to(q0 + np.array([5 * res[0], 0, 0, 0, 0, 0]))  # moved by something else
+    assert np.array_equal(r._command_base(r.stage.pose()), r.stage.pose())
