@@ -207,9 +207,20 @@ class SimulatedMicroscope:
         return o.defocus_px_per_m * np.abs(self.depth(T_cD, uv) - self.focus_depth_m)
 
     def focus_at(self, q: NDArray[np.float64]) -> None:
-        """Turn the focus so the die's top-face centre is in focus at stage pose ``q``, as the
+        """Turn the focus onto the die point on the optical axis at stage pose ``q``, as the
         paper does before recording the desired image (Sec. IV-B)."""
-        self.focus_depth_m = float(self.die_in_camera(q)[2, 3])
+        self.focus_depth_m = self.view_centre_depth(q)
+
+    def view_centre_depth(self, q: NDArray[np.float64]) -> float:
+        """Depth (m) of the die point seen at the principal point at stage pose ``q``."""
+        return float(self.depth(self.die_in_camera(q), self.K[:2, 2][None, :])[0])
+
+    def view_depth_spread_m(self, q: NDArray[np.float64]) -> float:
+        """Largest |Z - Z_centre| (m) over the view's corners at stage pose ``q``: 0 for a level
+        die, theta h for one tilted by theta (h the view's half extent across the tilt axis).
+        Times m it is the corners' blur (eq. 15) with the focus at the view centre."""
+        depth = self.depth(self.die_in_camera(q), self._corners)
+        return float(np.max(np.abs(depth - self.view_centre_depth(q))))
 
     def die_covers_view(self, q: NDArray[np.float64]) -> bool:
         """True when every image corner sees the die's top face."""

@@ -215,6 +215,27 @@ def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMi
     return SimulatedMicroscope(die, mc)
 
 
+class UnusablePose(UnreachablePose):
+    """A pose a trial cannot use: beyond the stage's reach, the die off the view, or too slanted
+    a target. Its message is the reason alone."""
+
+    def __init__(self, pose: Array, reason: str) -> None:
+        super().__init__(pose, reason)
+        self.args = (reason,)
+
+
+MAX_TARGET_BLUR_PX = 1.5
+"""Largest blur (px, eq. 15) a desired pose may leave at the view's corners with the centre in
+focus (about 1.3° of ry or 1.7° of rx at 40 px/mm): measured, tilts up to 1.5 px converge
+within the paper's bounds, while at 1.95 px (ry 1.7°) rx ends 0.09° off."""
+TILTED_TARGET_BLUR_PX = 0.1
+"""A desired pose whose view blurs by more than this at its corners (px of blur, eq. 15) is
+'tilted': only a band of its desired image is in focus, so G peaks wherever the most textured
+band is sharpest, not at the desired z (1 µm off at 0.5°, no convergence at 1°, measured).
+Near such a target the hybrid hands z, and the other axes, to the 6-DoF intensity law."""
+HANDOVER_SIGMA_PX = (1.0, 4.0)
+"""(hand over below, take back above): G's blur estimate between which a tilted target's z
+passes from G to intensity and back."""
 ALIGNED_SHIFT_M = 1e-6
 ALIGNED_ROTATION_RAD = 0.01 * DEG
 """Focus-peak samples are kept while x, y are within ALIGNED_SHIFT_M and rz (and at least rx,
@@ -235,17 +256,17 @@ class ServoRunner:
     def reset(self, config: TrialConfig | None = None) -> None:
         """Start a new trial: move to the start pose, record the desired image and features."""
         config = config or self.config
-        for pose, what in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
-            ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
-            if not ok:
-                raise UnreachablePose(pose, f"{what} pose is outside the stage's reach: {why}")
-        self.config = config
         m = self.microscope
         d = config.projection_distance_m
         if d is not None and m.config.optics.projection_distance_m != d:
             # The camera's pose and intrinsics follow from it: a new microscope on the same die.
             optics = replace(m.config.optics, projection_distance_m=d)
-            m = self.microscope = SimulatedMicroscope(m.die, replace(m.config, optics=optics), pivot_m=m.pivot_m)
+            m = SimulatedMicroscope(m.die, replace(m.config, optics=optics), pivot_m=m.pivot_m)
+        for pose, role in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
+            why = self.pose_problem(pose, role, m, config.defocus_px_per_m)
+            if why:
+                raise UnusablePose(pose, why)
+        self.config, self.microscope = config, m
         if m.config.optics.defocus_px_per_m != config.defocus_px_per_m:
             m.config = replace(m.config, optics=replace(m.config.optics, defocus_px_per_m=config.defocus_px_per_m))
         m.noise_scale = config.noise
@@ -276,12 +297,32 @@ class ServoRunner:
         self._smoothing_px, self._settled = float(config.initial_smoothing_px), 0
         self.trajectory: list[Array] = []
 
+    def pose_problem(self, pose: Array, role: str = "desired", microscope: SimulatedMicroscope | None = None,
+                     m_px_per_m: float | None = None) -> str:
+        """Why ``pose`` (m, rad) cannot be a trial's ``role`` ("desired" or "start") pose, or "".
+
+        Beyond the stage's reach, the die must fill the view (the image needs it), and a
+        desired pose may tilt the die only so far that, with the view centre in focus, its
+        corners blur by at most :data:`MAX_TARGET_BLUR_PX`."""
+        m = microscope or self.microscope
+        ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
+        if not ok:
+            return f"{role} pose is outside the stage's reach: {why}"
+        if not m.die_covers_view(pose):
+            return f"at the {role} pose the die would not fill the microscope's field of view"
+        blur = (m_px_per_m or m.config.optics.defocus_px_per_m) * m.view_depth_spread_m(pose)
+        if role == "desired" and blur > MAX_TARGET_BLUR_PX:
+            return (f"the desired pose tilts the die so far that, with the view centre in focus, the "
+                    f"view's corners blur by {blur:.2f} px (at most {MAX_TARGET_BLUR_PX:g} px: the focus "
+                    "cue cannot place z on so slanted a target)")
+        return ""
+
     def set_desired(self, pose: Array, move_back: bool = True) -> None:
         """Teach a new desired pose: visit it, grab the desired image, come back (m, rad)."""
         pose = np.asarray(pose, float)
-        ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
-        if not ok:
-            raise UnreachablePose(pose, f"desired pose is outside the stage's reach: {why}")
+        why = self.pose_problem(pose, "desired")
+        if why:
+            raise UnusablePose(pose, why)
         here = self.stage.pose()
         self.stage.move_to(pose)
         self.desired_pose = self.stage.pose()
@@ -292,6 +333,7 @@ class ServoRunner:
         if move_back:
             self.stage.move_to(here)
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
+        self._target_depth_spread_m = self.microscope.view_depth_spread_m(self.desired_pose)
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
         self._remaining, self._remaining_std = [], []
@@ -315,13 +357,32 @@ class ServoRunner:
                                               light_compensation=cfg.light_compensation)
         max_rate = np.asarray(self.stage.limits.max_speed, float)
         self.law = (HybridLaw if cfg.method == "hybrid" else IntensityLaw)(self.gains, max_rate)
+        self._handover_law = IntensityLaw(self.gains, max_rate)
+        self._handed_over = False
+
+    @property
+    def target_blur_px(self) -> float:
+        """Largest defocus blur (px, eq. 15) in the desired image: 0 for a level target, m
+        theta h for one tilted by theta (h the view's half extent across the tilt axis)."""
+        return self.gradient.m * self._target_depth_spread_m
+
+    def _focus_drives_z(self, sigma_px: float) -> bool:
+        """Whether G drives z this iteration (eq. 28) or, near a tilted target, intensity does."""
+        if self.target_blur_px <= TILTED_TARGET_BLUR_PX:
+            return True
+        below, above = HANDOVER_SIGMA_PX
+        if sigma_px < below:
+            self._handed_over = True
+        elif sigma_px > above:
+            self._handed_over = False
+        return not self._handed_over
 
     def _noise_variance(self, grey: float) -> float:
         return float(self.microscope.noise_std_grey(np.float64(grey)) ** 2)
 
     def set_gains(self, gains: Gains) -> None:
         self.gains = gains
-        self.law.gains = self._law_gains()
+        self.law.gains = self._handover_law.gains = self._law_gains()
 
     def _law_gains(self) -> Gains:
         if self.refining_since is None:
@@ -330,7 +391,7 @@ class ServoRunner:
 
     def _begin_refinement(self) -> None:
         self.refining_since = self.iteration
-        self.law.gains = self._law_gains()
+        self.law.gains = self._handover_law.gains = self._law_gains()
         self.focus_peak.window += self.config.stop.refine_iterations
 
     def set_light(self, level: float) -> None:
@@ -383,9 +444,11 @@ class ServoRunner:
         photometric = _FEATURE_WORKER.submit(self._photometric_terms, image)
         meas = self.gradient.measure(image, side)
         e, LtL, Lte = photometric.result()
+        focus_z = hybrid and self._focus_drives_z(meas.sigma_px)
         if cfg.method == "hybrid" and cfg.defocus_aware:
             version = self.photometric.reference_version
-            self.photometric.set_blur(meas.sigma_px, self._smoothing_px)
+            # Near a tilted target G's sigma is not the image's blur: compare with I* itself.
+            self.photometric.set_blur(meas.sigma_px if focus_z else 0.0, self._smoothing_px)
             if self.photometric.reference_version != version:
                 e, LtL, Lte = self._photometric_terms(image)
         eI = float(e @ e) / e.size
@@ -396,7 +459,11 @@ class ServoRunner:
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
-        if hybrid:
+        if hybrid and not focus_z:
+            peak_fit.result()
+            self._z_peak = None
+            out = self._handover_law.compute(kin, LtL, Lte, k, noise_var)
+        elif hybrid:
             peak = FocusPeak.with_std(peak_fit.result(), noise_G)
             self._z_peak = None
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
@@ -413,7 +480,7 @@ class ServoRunner:
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var)
-        if hybrid and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
+        if focus_z and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
                                     ~out.driven & (self._smoothing_px == 0), self.aligned_tilt_rad()):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
@@ -521,7 +588,7 @@ class ServoRunner:
         recent = np.array(self._remaining[-rule.window:])
         noise = np.array(self._remaining_std[-rule.window:]).mean(axis=0) / math.sqrt(rule.window)
         within = np.abs(recent.mean(axis=0)) <= np.maximum(np.array(rule.tolerance), rule.noise_sigmas * noise)
-        if isinstance(self.law, HybridLaw):
+        if isinstance(self.law, HybridLaw) and not self._handed_over:
             # z is done only once the focus-peak fit is full and the stage sits on its peak.
             q_z = self.stage.pose()[2]
             within[2] = (self._z_peak is not None and self.focus_peak.full

@@ -619,13 +619,9 @@ class LabState:
         self._step_times.clear()
         self._record_times = []
 
-    def _acceptable(self, q: NDArray) -> tuple[bool, str]:
-        ok, why = self._runner.stage.geometry.reachable(q, self._runner.stage.limits)
-        if not ok:
-            return ok, why
-        if not self._runner.microscope.die_covers_view(q):
-            return False, "the die would not fill the microscope's field of view"
-        return True, ""
+    def _acceptable(self, q: NDArray, role: str = "desired") -> tuple[bool, str]:
+        why = self._runner.pose_problem(q, role)
+        return not why, why
 
     def _set_desired(self, requested: NDArray, origin: str) -> None:
         if requested.shape != (6,) or not np.all(np.isfinite(requested)):
@@ -665,7 +661,7 @@ class LabState:
         desired = np.asarray(self._config.desired, float)
         for _ in range(self.settings.random_start.attempts):
             offset = self._rng.uniform(-half, half)
-            if self._acceptable(desired + offset)[0]:
+            if self._acceptable(desired + offset, "start")[0]:
                 self._reset(replace(self._config, start_offset=tuple(float(v) for v in offset), scenario="random"))
                 return
         raise ValueError("no random start within reach of this target; move the target towards home")

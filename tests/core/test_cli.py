@@ -90,6 +90,15 @@ def test_desired_outside_the_stage_travel():
     _assert_usage_error(["trial", "--desired=0,0,0,0,0,25", "--json"])
 
 
+def test_too_slanted_a_target_or_a_view_off_the_die_is_refused():
+    line, _ = _assert_usage_error(["trial", "--desired=0,0,0,3,0,0", "--json"])
+    assert "corners blur by 2.59 px" in line and "at most 1.5 px" in line
+    line, _ = _assert_usage_error(["trial", "--desired=2000,-1500,1000,0,0,0", "--json"])
+    assert "would not fill the microscope's field of view" in line
+    line, _ = _assert_usage_error(["trial", "--start=0,2000,0,0,0,0", "--json"])
+    assert line.endswith("at the start pose the die would not fill the microscope's field of view")
+
+
 def test_bad_out_extension(tmp_path):
     line, _ = _assert_usage_error(["trial", "--max-iter=1", "--json", f"--out={tmp_path / 'records.txt'}"])
     assert ".csv" in line and ".parquet" in line

@@ -257,6 +257,23 @@ def test_die_covers_view(textured):
     assert not textured.die_covers_view(_pose(y=2.0e-3))
 
 
+@pytest.mark.parametrize("rx_deg, ry_deg", [(0.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.7, 0.7)])
+def test_view_depth_spread_is_the_tilt_across_the_view(textured, rx_deg, ry_deg):
+    """A die tilted by rx spreads its depth over the view's half height h_v by about h_v rx
+    (ry: half width), relative to the depth at the view centre, where focus_at focuses."""
+    o = textured.config.optics
+    hu, hv = 0.5 * (o.width_px - 1) * o.pixel_m, 0.5 * (o.height_px - 1) * o.pixel_m
+    q = _pose(x=0.3e-3, rx=np.deg2rad(rx_deg), ry=np.deg2rad(ry_deg))
+    expected = hv * abs(np.tan(np.deg2rad(rx_deg))) + hu * abs(np.tan(np.deg2rad(ry_deg)))
+    assert textured.view_depth_spread_m(q) == pytest.approx(expected, rel=0.01, abs=1e-12)
+    focus = textured.focus_depth_m
+    try:
+        textured.focus_at(q)
+        assert textured.defocus_sigma(textured.die_in_camera(q), CENTRE) == pytest.approx(0.0, abs=1e-9)
+    finally:
+        textured.focus_depth_m = focus
+
+
 # ----------------------------------------------------------------------------------------
 # core.defocus.gaussian_blur: eq. 14 at every scale
 # ----------------------------------------------------------------------------------------

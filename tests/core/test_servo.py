@@ -182,6 +182,38 @@ def test_unreachable_start_is_refused():
         ServoRunner(TrialConfig(start_offset=(0.0, 0.0, 3.5e-3, 0.0, 0.0, 0.0), **SMALL))
 
 
+def test_unusable_poses_are_refused_and_leave_the_trial_intact(small_runner):
+    r = small_runner
+    before = (r.config, r.stage.pose().copy(), r.desired_pose.copy())
+    slanted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(3.0), 0.0])  # 320x240: 1.6 mm wide
+    assert "blur by" in r.pose_problem(slanted) and r.pose_problem(slanted, "start") == ""
+    assert "field of view" in r.pose_problem(np.array([0.0, 2.0e-3, 0, 0, 0, 0]), "start")
+    with pytest.raises(UnreachablePose, match="at most 1.5 px"):
+        r.set_desired(slanted)
+    with pytest.raises(UnreachablePose, match="field of view"):
+        r.reset(replace(r.config, start_offset=(0.0, 2.0e-3, 0.0, 0.0, 0.0, 0.0)))
+    assert r.config == before[0] and np.array_equal(r.stage.pose(), before[1])
+    assert np.array_equal(r.desired_pose, before[2])
+    # the limit is in px of blur: a deeper depth of field accepts the same tilt
+    assert r.pose_problem(slanted, microscope=r.microscope, m_px_per_m=10e3) == ""
+
+
+@pytest.mark.parametrize("desired_deg", [(1.0, 0.0), (0.0, -1.3)])
+def test_a_tilted_target_is_reached_by_handing_z_to_intensity(desired_deg):
+    """A target tilted by 1° (0.86 px of blur at the view's corners) has only a band in focus:
+    G peaks where the most textured band is sharpest, and z by the focus peak stalled ~5 µm off.
+    Near it the hybrid hands z (and the other axes) to the 6-DoF intensity law."""
+    desired = (0.0, 0.0, 0.0, np.deg2rad(desired_deg[0]), np.deg2rad(desired_deg[1]), 0.0)
+    runner = ServoRunner(scenario_config("paper-compare", desired=desired))
+    assert runner.target_blur_px > 0.5
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    assert runner._handed_over
+    err = runner.summary()["final_error"]
+    assert abs(err["z_um"]) < 0.2 and abs(err["x_um"]) < 0.2 and abs(err["y_um"]) < 0.2
+    assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
+
+
 # ----------------------------------------------------------------------------------------
 # configuration
 # ----------------------------------------------------------------------------------------
