@@ -435,10 +435,12 @@ class GradientEnergyFeature:
         self.noise_variance = noise_variance
         self.light_compensation = light_compensation
         desired = np.asarray(desired, np.float32)
+        self._desired = desired
         self._desired_mean = float(crop(desired, border).mean())
-        var = self._noise_var(self._mean_grey(desired)) / max(desired_frames, 1)
-        self.model = DefocusModel(desired, border, var)
-        self.G_desired = gradient_energy(desired, border) - DERIVATIVE_NOISE_GAIN * var
+        self._desired_noise_floor = DERIVATIVE_NOISE_GAIN * self._noise_var(self._mean_grey(desired)) / max(desired_frames, 1)
+        self.model = DefocusModel(desired, border, self._desired_noise_floor / DERIVATIVE_NOISE_GAIN)
+        self.G_desired = gradient_energy(desired, border) - self._desired_noise_floor
+        self._desired_g: NDArray[np.float32] | None = None
 
     def _mean_grey(self, image: NDArray) -> float:
         return float(cv2.mean(crop(image, self.border))[0])
@@ -457,8 +459,38 @@ class GradientEnergyFeature:
         return self._energy(image, self._mean_grey(image))
 
     def _energy(self, image: NDArray, mean_grey: float) -> float:
+        if image.dtype == np.uint8 and _saturated(roi := crop(image, self.border)):
+            return self._unsaturated_energy(image, roi)
         scale = self._desired_mean / max(mean_grey, 1e-6) if self.light_compensation else 1.0
         return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * self._noise_var(mean_grey))
+
+    def _unsaturated_energy(self, image: NDArray[np.uint8], roi: NDArray[np.uint8]) -> float:
+        """G of a frame with pixels clipped at 255, in the units of an unclipped one.
+
+        Clipping flattens the gradient inside bright regions and sharpens it at their edges,
+        and the clipped share follows the light, so G over the whole frame would move with the
+        light and fall short of G* at focus (at light 2, 42 % of the die clips and G stayed
+        under G* by 24 %: the focus peak was never sampled). G and G* are taken over the
+        pixels at least 3 px (the filter's reach) from a clipped one, and G is reported as
+        G* times their ratio.
+        """
+        r = len(DERIVATIVE_TAPS) // 2
+        clipped = (roi >= 255).astype(np.uint8)
+        usable = cv2.dilate(clipped, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) == 0
+        if not usable.any():
+            return 0.0
+        if self._desired_g is None:
+            gu, gv = feature_gradient(self._desired, self.border)
+            self._desired_g = gu * gu + gv * gv
+        gu, gv = feature_gradient(image, self.border)
+        g = gu * gu + gv * gv
+        mask = usable.astype(np.uint8)
+        lit_mean = cv2.mean(roi, mask)[0]
+        desired_lit_mean = cv2.mean(crop(self._desired, self.border), mask)[0]
+        scale = desired_lit_mean / max(lit_mean, 1e-6) if self.light_compensation else 1.0
+        G = scale**2 * (cv2.mean(g, mask)[0] - DERIVATIVE_NOISE_GAIN * self._noise_var(lit_mean))
+        G_star = cv2.mean(self._desired_g, mask)[0] - self._desired_noise_floor
+        return self.G_desired * G / max(G_star, 1e-12)
 
     def measure(self, image: NDArray, side: float) -> GradientEnergyMeasurement:
         """e_G and L_G for ``image``; ``side`` = +1 above focus (sigma grows with z), -1 below.

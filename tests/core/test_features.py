@@ -311,6 +311,30 @@ def test_energy_removes_the_expected_noise_floor(microscope):
     assert f0.measure(noisy, 1.0).noise == f0.noise(noisy) == 0
 
 
+def test_energy_of_a_clipped_frame_reads_as_the_unclipped_one_at_focus(microscope):
+    """At light 2 about 40 % of the die clips at 255. Over the whole frame G then falls ~20 %
+    short of the unclipped G, so at focus it never reached G*; taken over the pixels away
+    from clipping and scaled by G* over the same pixels, it matches at focus and still falls
+    with defocus (by its own curve: the unclipped, darker pixels lose their detail at another
+    rate than the whole frame)."""
+    light = microscope.light_level
+    f = GradientEnergyFeature(microscope.render(np.zeros(6)).astype(np.float32), M_PX_PER_M,
+                              light_compensation=True)
+    frames = {}
+    try:
+        microscope.light_level = 2.0
+        for z in (0.0, 10e-6, 20e-6):
+            frames[z] = microscope.render(np.array([0, 0, z, 0, 0, 0]))
+    finally:
+        microscope.light_level = light
+    at_focus = frames[0.0]
+    assert np.mean(at_focus == 255) > 0.2
+    scale = f._desired_mean / crop(at_focus, 10).mean()  # the light compensation over every pixel
+    assert abs(scale**2 * gradient_energy(at_focus) / f.G_desired - 1) > 0.1
+    assert f.energy(at_focus) == pytest.approx(f.G_desired, rel=0.02)
+    assert f.energy(frames[0.0]) > f.energy(frames[10e-6]) > f.energy(frames[20e-6])
+
+
 # ----------------------------------------------------------------------------------------
 # FocusSide
 # ----------------------------------------------------------------------------------------

@@ -144,6 +144,18 @@ def test_light_steps_apply_at_their_iteration():
     assert levels == [1.0, 1.0, 0.7, 0.7]
 
 
+def test_a_light_step_that_clips_40_percent_of_the_die_still_converges():
+    """Light 2 at iteration 8 (the web lab's brightest): 42 % of the die clips at 255. G is
+    taken away from the clipping, and where G reaches G* (L_G = 0, e_G / L_G no longer moves
+    z) the focus dither samples both sides of the peak until the fit can place it; before,
+    the trial stalled 7.5 µm off focus with rx 0.13° off."""
+    runner = ServoRunner(scenario_config("paper-light", light_steps=((8, 2.0),)))
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["z_um"]) < 0.4 and abs(err["rx_deg"]) < 0.054 and abs(err["ry_deg"]) < 0.072
+
+
 def test_set_gains_reaches_the_law(small_runner):
     g = Gains(lam=5.0)
     small_runner.set_gains(g)
