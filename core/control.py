@@ -27,6 +27,7 @@ class Gains:
     """
 
     lam: float = 20.0
+    """At most 1 / dt_s (25/s): a step may remove at most the whole estimated error."""
     lam_z: float = 20.0
     mu: float = 0.01
     mu_final: float = 1e-4
@@ -51,6 +52,11 @@ class Gains:
                 raise ValueError(f"gain {name} must be a finite number >= 0, got {v}")
         if self.dt_s <= 0:
             raise ValueError("dt_s must be > 0")
+        for name in ("lam", "lam_z"):
+            if getattr(self, name) * self.dt_s > 1.0:
+                raise ValueError(f"gain {name} = {getattr(self, name):g}/s is above 1/dt = {1 / self.dt_s:g}/s: one "
+                                 "step would move past the estimated error and the sampled loop overshoots "
+                                 "(at 30/s paper-6dof ends in a limit cycle)")
 
     def mu_at(self, iteration: int) -> float:
         return self.mu if iteration < self.mu_switch_iteration else self.mu_final

@@ -21,6 +21,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
+from core.control import Gains
 from core.scenarios import SCENARIOS
 from core.servo import POSE_UNITS
 from webapp.lab import (LIGHT_RANGE, METHODS, NOISE_RANGE, SPEED_RANGE, ChoosePreset, ClearLightSteps, Command,
@@ -60,7 +61,9 @@ class NumberRange:
 # Widget ranges (display units). The desired pose stays inside Table I of the paper.
 POSE_RANGES = (NumberRange(-6000, 6000, 1), NumberRange(-6000, 6000, 1), NumberRange(-3000, 3000, 1),
                NumberRange(-10, 10, 0.01), NumberRange(-10, 10, 0.01), NumberRange(-20, 20, 0.01))
-GAIN_RANGES = {"lam": NumberRange(0, 100, 0.5), "lam_z": NumberRange(0, 100, 0.5), "mu": NumberRange(0, 1, 0.001)}
+_MAX_GAIN = 1.0 / Gains().dt_s  # a step may remove at most the whole estimated error
+GAIN_RANGES = {"lam": NumberRange(0, _MAX_GAIN, 0.5), "lam_z": NumberRange(0, _MAX_GAIN, 0.5),
+               "mu": NumberRange(0, 1, 0.001)}
 LIGHT = NumberRange(LIGHT_RANGE[0], LIGHT_RANGE[1], 0.01)
 NOISE = NumberRange(NOISE_RANGE[0], NOISE_RANGE[1], 0.05)
 SPEED = NumberRange(SPEED_RANGE[0], SPEED_RANGE[1], 1)

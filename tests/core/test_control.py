@@ -152,6 +152,17 @@ def test_gains_reject_zero_period_and_accept_zero_gains():
     assert g.mu_at(0) == 0.0 and g.mu_at(g.mu_switch_iteration) == g.mu_final
 
 
+@SETTINGS
+@given(name=st.sampled_from(["lam", "lam_z"]), lam_dt=st.floats(1.0 + 1e-9, 1e6), dt=st.floats(1e-3, 1.0))
+def test_gains_reject_a_step_past_the_estimated_error(name, lam_dt, dt):
+    """lam dt > 1 moves past the estimated error each step (measured: lam = 30/s at dt = 0.04 s
+    leaves paper-6dof in a limit cycle; 25/s converges)."""
+    within = dict(lam=0.5 / dt, lam_z=0.5 / dt, dt_s=dt)
+    with pytest.raises(ValueError, match=f"gain {name} .* above 1/dt"):
+        Gains(**{**within, name: lam_dt / dt})
+    assert getattr(Gains(**{**within, name: 1.0 / dt}), name) == pytest.approx(1.0 / dt)
+
+
 def test_mu_schedule_and_gate():
     g = Gains(mu=0.01, mu_final=1e-4, mu_switch_iteration=5)
     assert [g.mu_at(k) for k in (0, 4, 5, 100)] == [0.01, 0.01, 1e-4, 1e-4]
