@@ -366,8 +366,17 @@ class ServoRunner:
         theta h for one tilted by theta (h the view's half extent across the tilt axis)."""
         return self.gradient.m * self._target_depth_spread_m
 
+    @property
+    def z_source(self) -> str:
+        """What drove z in the last iteration: "G" (eq. 28), "focus peak" (the fit near focus) or
+        "intensity" (the baseline law, or the hybrid near a tilted target)."""
+        if not isinstance(self.law, HybridLaw) or self._handed_over:
+            return "intensity"
+        return "focus peak" if self._z_peak is not None else "G"
+
     def _focus_drives_z(self, sigma_px: float) -> bool:
-        """Whether G drives z this iteration (eq. 28) or, near a tilted target, intensity does."""
+        """Whether G drives z this iteration (eq. 28) or, near a tilted target, intensity does;
+        updates the hand-over from G's blur estimate ``sigma_px`` (with hysteresis)."""
         if self.target_blur_px <= TILTED_TARGET_BLUR_PX:
             return True
         below, above = HANDOVER_SIGMA_PX
@@ -460,7 +469,7 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
         if hybrid and not focus_z:
-            peak_fit.result()
+            peak_fit.result()  # started before it was known whether G drives z
             self._z_peak = None
             out = self._handover_law.compute(kin, LtL, Lte, k, noise_var)
         elif hybrid:

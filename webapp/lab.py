@@ -245,6 +245,8 @@ class LabSnapshot:
     """What the servo thread is doing when it is not servoing ("computing the z sweep")."""
     refining_since: int | None = None
     """Iteration at which the trial's low-gain refinement phase began (None before)."""
+    z_source: str = ""
+    """What drove z in the last iteration (:attr:`core.servo.ServoRunner.z_source`)."""
 
 
 def records_csv(records: tuple[IterationRecord, ...] | list[IterationRecord]) -> str:
@@ -693,7 +695,7 @@ class LabState:
             record_times=tuple(self._record_times), live_image=r.last_image,
             desired_image=r.desired_image, error_image=r.error_image(), trajectory_camera=traj,
             loop_rate_hz=self._loop_rate(), z_sweep=self._sweep, notices=tuple(self._notices),
-            busy=self._busy, refining_since=r.refining_since,
+            busy=self._busy, refining_since=r.refining_since, z_source=r.z_source,
         )
 
 

@@ -39,7 +39,7 @@ def small_runner():
 
 def test_hybrid_paper_compare_converges_accurately(compare_trial):
     runner, records = compare_trial
-    assert runner.converged and runner.done
+    assert runner.converged and runner.done and runner.z_source == "focus peak"
     assert runner.stop_reason.startswith("converged")
     assert len(records) == runner.iteration < runner.config.max_iterations
     err = runner.summary()["final_error"]
@@ -101,7 +101,7 @@ def test_intensity_only_fails_from_heavy_blur():
     runner = ServoRunner(cfg)
     for _ in runner.run():
         pass
-    assert runner.done and not runner.converged
+    assert runner.done and not runner.converged and runner.z_source == "intensity"
     assert runner.stop_reason and not runner.stop_reason.startswith("converged")
     assert runner.records[0].sigma_px > 100  # it started heavily blurred
 
@@ -220,7 +220,7 @@ def test_a_tilted_target_is_reached_by_handing_z_to_intensity(desired_deg):
     assert runner.target_blur_px > 0.5
     list(runner.run())
     assert runner.converged, runner.stop_reason
-    assert runner._handed_over
+    assert runner._handed_over and runner.z_source == "intensity"
     err = runner.summary()["final_error"]
     assert abs(err["z_um"]) < 0.2 and abs(err["x_um"]) < 0.2 and abs(err["y_um"]) < 0.2
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
