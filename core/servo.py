@@ -486,9 +486,9 @@ class ServoRunner:
                 z_known = None
                 self._z_std = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / self.gradient.m
                 z_limit = self.focus_side.step_limit(self.gains.lam_z * self.gains.dt_s * meas.distance_m)
-                if meas.sigma_px <= self.focus_peak.sigma_max_px:
-                    # Where G reaches G* (L_G = 0) e_G / L_G stops z wherever it is; the dither
-                    # keeps sampling both sides until the fit can place the peak.
+                if meas.L_G == 0:
+                    # Where G reaches G* (sigma = 0, L_G = 0) e_G / L_G would stop z wherever it
+                    # is; the dither keeps sampling both sides until the fit can place the peak.
                     z_offset -= self.focus_peak.dither_m * (1 if k % 2 else -1)
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known)
