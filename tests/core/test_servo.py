@@ -397,8 +397,8 @@ def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
 def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
     """After the stop rule first passes, the runner servos ``refine_iterations`` more at
     ``refine_gain`` x lam; over five noise seeds that leaves a smaller tilt and z error than
-    stopping at once (over seeds 0-9: medians 0.0017° / 0.0018° against 0.0046° / 0.0046° in
-    rx / ry, 0.019 µm against 0.066 µm in z; where a single trial stops in the residual
+    stopping at once (over seeds 0-9: medians 0.0016° / 0.0018° against 0.0056° / 0.0060° in
+    rx / ry, 0.0095 µm against 0.081 µm in z; where a single trial stops in the residual
     wobble varies, so three seeds were too few)."""
     from dataclasses import replace
 
