@@ -89,6 +89,30 @@ def observable_axes(H: Array, noise_var: float, gate: Array, H_inv: Array | None
     return keep
 
 
+def tilt_gate(gate: Array, noise_var: float, misfit_var: float) -> Array:
+    """The observability gate with rx, ry held to the fit's misfit as well as to the noise.
+
+    The gate compares an estimate's noise std with ``gate``; rx and ry, which heavy blur makes
+    all but indistinguishable from x and y, are also held back while the image differs from
+    the model (I* blurred and smoothed) by more than noise: their gate shrinks by
+    sqrt(noise_var / misfit_var). With the sensor noise low the gate would otherwise drive the
+    tilts from an estimate made of model error (a target at x 1.5, y 0.5 mm with the noise at
+    0.3: the tilt ran to the stage's limit)."""
+    out = np.array(gate, float)
+    if misfit_var > noise_var > 0:
+        out[3:5] *= np.sqrt(noise_var / misfit_var)
+    return out
+
+
+def misfit_variance(e: Array, LtL: Array, Lte: Array, n_params: int = 6) -> float:
+    """Per-pixel variance of the least-squares residual of e on L_I: (e.e - Lte^T LtL^-1 Lte) / (N - 6)."""
+    try:
+        explained = float(Lte @ np.linalg.solve(LtL, Lte))
+    except np.linalg.LinAlgError:
+        explained = 0.0
+    return max(float(e @ e) - explained, 0.0) / max(e.size - n_params, 1)
+
+
 def gated_rate(H: Array, g: Array, lam: float, mu: float, observable: NDArray[np.bool_]) -> Array:
     """Eq. 5 restricted to the ``observable`` axes; the others get zero rate."""
     if observable.all():
@@ -175,11 +199,14 @@ class IntensityLaw:
     def __init__(self, gains: Gains, max_rate: Array):
         self.gains, self.max_rate = gains, np.asarray(max_rate, float)
 
-    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, iteration: int, noise_var: float) -> ControlOutput:
+    def compute(self, kin: Kinematics, LtL: Array, Lte: Array, iteration: int, noise_var: float,
+                misfit_var: float = 0.0) -> ControlOutput:
+        """``misfit_var``: per-pixel variance the least-squares fit leaves unexplained (see
+        :func:`tilt_gate`)."""
         gn = self.gains
         H, g = kin.normal_equations(LtL, Lte)
         remaining, std, H_inv = _gauss_newton_estimate(H, g, noise_var)
-        observable = observable_axes(H, noise_var, gn.gate(), H_inv)
+        observable = observable_axes(H, noise_var, tilt_gate(gn.gate(), noise_var, misfit_var), H_inv)
         nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable)
         return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std, observable)
 
@@ -205,7 +232,7 @@ class HybridLaw:
 
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, z_offset_m: float,
                 z_step_limit_m: float, iteration: int, noise_var: float,
-                z_known_m: float | None = None) -> ControlOutput:
+                z_known_m: float | None = None, misfit_var: float = 0.0) -> ControlOutput:
         """``z_offset_m``: the target of eq. 28, e_G / L_G or the focus-peak step.
 
         ``z_known_m``: the stage z minus the focus estimate, where that is sure (the focus-peak
@@ -222,7 +249,7 @@ class HybridLaw:
         remaining, std = np.zeros(6), np.zeros(6)
         remaining[ax], std[ax], H_inv = _gauss_newton_estimate(H5, g5, noise_var)
         nu, driven = np.zeros(6), np.ones(6, bool)  # z is G's (eq. 28), always driven
-        driven[ax] = observable_axes(H5, noise_var, gn.gate()[ax], H_inv)
+        driven[ax] = observable_axes(H5, noise_var, tilt_gate(gn.gate(), noise_var, misfit_var)[ax], H_inv)
         nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), driven[ax])
         q_dot = saturate(kin.stage_rates(nu), self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.control import Gains, HybridLaw, IntensityLaw, Kinematics
+from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
 from core.features import (MAX_DITHER_SCALE, FocusPeak, FocusSide, GradientEnergyFeature,
                            InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import rotvec_from_rotation
@@ -468,10 +468,11 @@ class ServoRunner:
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
+        misfit_var = misfit_variance(e, LtL, Lte)
         if hybrid and not focus_z:
             peak_fit.result()  # started before it was known whether G drives z
             self._z_peak = None
-            out = self._handover_law.compute(kin, LtL, Lte, k, noise_var)
+            out = self._handover_law.compute(kin, LtL, Lte, k, noise_var, misfit_var)
         elif hybrid:
             peak = FocusPeak.with_std(peak_fit.result(), noise_G)
             self._z_peak = None
@@ -491,9 +492,9 @@ class ServoRunner:
                     # is; the dither keeps sampling both sides until the fit can place the peak.
                     z_offset -= self.focus_peak.dither_m * (1 if k % 2 else -1)
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
-            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known)
+            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var)
         else:
-            out = self.law.compute(kin, LtL, Lte, k, noise_var)
+            out = self.law.compute(kin, LtL, Lte, k, noise_var, misfit_var)
         if focus_z and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
                                     ~out.driven & (self._smoothing_px == 0), self.aligned_tilt_rad()):
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift

@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from core.control import (
     INTENSITY_AXES,
+    misfit_variance,
+    tilt_gate,
     Gains,
     HybridLaw,
     IntensityLaw,
@@ -321,3 +323,22 @@ def test_laws_report_the_axes_they_drove():
 def test_hybrid_z_rate(offset, limit, expected):
     law = HybridLaw(Gains(lam_z=20.0, dt_s=0.04), MAX_RATE)
     assert law.z_rate(offset, limit) == pytest.approx(expected)
+
+
+def test_misfit_variance_is_what_the_fit_leaves_unexplained():
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(20000, 6))
+    x = rng.normal(size=6)
+    LtL, exact = L.T @ L, L @ x
+    assert misfit_variance(exact, LtL, L.T @ exact) == pytest.approx(0.0, abs=1e-9)
+    noisy = exact + rng.normal(0.0, 2.0, exact.size)
+    assert misfit_variance(noisy, LtL, L.T @ noisy) == pytest.approx(4.0, rel=0.05)
+
+
+def test_tilt_gate_shrinks_only_rx_ry_and_only_beyond_the_noise():
+    gate = Gains().gate()
+    np.testing.assert_array_equal(tilt_gate(gate, 2.0, 1.0), gate)
+    np.testing.assert_array_equal(tilt_gate(gate, 2.0, 2.0), gate)
+    shrunk = tilt_gate(gate, 1.0, 4.0)
+    np.testing.assert_allclose(shrunk[3:5], 0.5 * gate[3:5])
+    np.testing.assert_array_equal(np.delete(shrunk, [3, 4]), np.delete(gate, [3, 4]))

@@ -156,6 +156,18 @@ def test_a_light_step_that_clips_40_percent_of_the_die_still_converges():
     assert abs(err["z_um"]) < 0.4 and abs(err["rx_deg"]) < 0.054 and abs(err["ry_deg"]) < 0.072
 
 
+def test_an_off_home_target_with_little_noise_keeps_the_tilt():
+    """Target at x 1.5, y 0.5 mm, sensor noise 0.3: under heavy blur the tilt estimate is
+    model error, not noise, and a gate on noise alone drove rx, ry to the stage's limit; held
+    to the fit's misfit too, the trial converges."""
+    cfg = scenario_config("paper-compare", desired=(1.5e-3, 0.5e-3, 0.0, 0.0, 0.0, 0.0), noise=0.3)
+    runner = ServoRunner(cfg)
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+
+
 def test_set_gains_reaches_the_law(small_runner):
     g = Gains(lam=5.0)
     small_runner.set_gains(g)
