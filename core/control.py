@@ -104,13 +104,14 @@ def tilt_gate(gate: Array, noise_var: float, misfit_var: float) -> Array:
     return out
 
 
-def misfit_variance(e: Array, LtL: Array, Lte: Array, n_params: int = 6) -> float:
-    """Per-pixel variance of the least-squares residual of e on L_I: (e.e - Lte^T LtL^-1 Lte) / (N - 6)."""
+def misfit_variance(ete: float, n: int, LtL: Array, Lte: Array, n_params: int = 6) -> float:
+    """Per-pixel variance of the least-squares residual of e on L_I, (e.e - Lte^T LtL^-1 Lte) / (N - 6),
+    from ``ete`` = e.e over the ``n`` feature pixels (the caller has it already for e_I^2)."""
     try:
         explained = float(Lte @ np.linalg.solve(LtL, Lte))
     except np.linalg.LinAlgError:
         explained = 0.0
-    return max(float(e @ e) - explained, 0.0) / max(e.size - n_params, 1)
+    return max(ete - explained, 0.0) / max(n - n_params, 1)
 
 
 def gated_rate(H: Array, g: Array, lam: float, mu: float, observable: NDArray[np.bool_]) -> Array:

@@ -460,7 +460,8 @@ class ServoRunner:
             self.photometric.set_blur(meas.sigma_px if focus_z else 0.0, self._smoothing_px)
             if self.photometric.reference_version != version:
                 e, LtL, Lte = self._photometric_terms(image)
-        eI = float(e @ e) / e.size
+        ete = float(e @ e)
+        eI = ete / e.size
         t2 = time.perf_counter()
         noise_G = meas.noise
         if self.focus_side.update(meas.G, self._prev_pred_dG, noise_G):
@@ -468,7 +469,7 @@ class ServoRunner:
         kin = Kinematics.at(self.microscope.T_cF[:3, :3], self._pivot_in_camera(q),
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
-        misfit_var = misfit_variance(e, LtL, Lte)
+        misfit_var = misfit_variance(ete, e.size, LtL, Lte)
         if hybrid and not focus_z:
             peak_fit.result()  # started before it was known whether G drives z
             self._z_peak = None
@@ -476,9 +477,9 @@ class ServoRunner:
         elif hybrid:
             peak = FocusPeak.with_std(peak_fit.result(), noise_G)
             self._z_peak = None
+            dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]
-                dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
                 z_offset, self._z_std = q[2] - peak[0] - dither, peak[1]
                 z_limit = self.gains.lam_z * self.gains.dt_s * max(abs(z_offset), meas.distance_m)
                 z_known = q[2] - peak[0]
@@ -490,7 +491,7 @@ class ServoRunner:
                 if meas.L_G == 0:
                     # Where G reaches G* (sigma = 0, L_G = 0) e_G / L_G would stop z wherever it
                     # is; the dither keeps sampling both sides until the fit can place the peak.
-                    z_offset -= self.focus_peak.dither_m * (1 if k % 2 else -1)
+                    z_offset -= dither
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var)
         else:

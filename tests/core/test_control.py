@@ -330,9 +330,9 @@ def test_misfit_variance_is_what_the_fit_leaves_unexplained():
     L = rng.normal(size=(20000, 6))
     x = rng.normal(size=6)
     LtL, exact = L.T @ L, L @ x
-    assert misfit_variance(exact, LtL, L.T @ exact) == pytest.approx(0.0, abs=1e-9)
+    assert misfit_variance(exact @ exact, exact.size, LtL, L.T @ exact) == pytest.approx(0.0, abs=1e-9)
     noisy = exact + rng.normal(0.0, 2.0, exact.size)
-    assert misfit_variance(noisy, LtL, L.T @ noisy) == pytest.approx(4.0, rel=0.05)
+    assert misfit_variance(noisy @ noisy, noisy.size, LtL, L.T @ noisy) == pytest.approx(4.0, rel=0.05)
 
 
 def test_tilt_gate_shrinks_only_rx_ry_and_only_beyond_the_noise():
