@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
 from core.features import (MAX_DITHER_SCALE, FocusPeak, FocusSide, GradientEnergyFeature,
                            InteractionMode, Intrinsics, PhotometricFeature)
-from core.geometry import rotvec_from_rotation
+from core.geometry import invert, rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.sample import Die, procedural_die
 from core.stage import SimulatedHexapod, UnreachablePose
@@ -349,6 +349,10 @@ class ServoRunner:
         depth = self.microscope.focus_depth_m
         self.intrinsics = Intrinsics(o.px, o.px, u0, v0, depth)
         self._view_centre = np.array([0.0, 0.0, depth])
+        T_F_view = invert(m.T_cF) @ np.append(self._view_centre, 1.0)
+        self._focus_point_P = (invert(self.stage.geometry.platform_transform(self.desired_pose)) @ T_F_view)[:3]
+        self._focus_height_offset = 0.0
+        self._focus_height_offset = self.focus_height(self.desired_pose) - float(self.desired_pose[2])
         self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
                                               light_compensation=cfg.light_compensation)
         self.gradient = GradientEnergyFeature(self.desired_image, o.defocus_px_per_m,
@@ -445,6 +449,7 @@ class ServoRunner:
         # The focus-peak fit needs only past samples: it runs on the other core during render.
         peak_fit = _FEATURE_WORKER.submit(self.focus_peak.fit) if hybrid else None
         q = self.stage.pose()
+        focus_h = self.focus_height(q)
         image = self.microscope.render(q)
         t1 = time.perf_counter()
         side = self.focus_side.side
@@ -480,9 +485,9 @@ class ServoRunner:
             dither = self.focus_peak.dither_m * (1 if k % 2 else -1)
             if peak is not None and peak[1] * self.gradient.m < self.config.stop.peak_std_px:
                 self._z_peak = peak[0]
-                z_offset, self._z_std = q[2] - peak[0] - dither, peak[1]
+                z_offset, self._z_std = focus_h - peak[0] - dither, peak[1]
                 z_limit = self.gains.lam_z * self.gains.dt_s * max(abs(z_offset), meas.distance_m)
-                z_known = q[2] - peak[0]
+                z_known = focus_h - peak[0]
             else:
                 z_offset = meas.e_G / meas.L_G if meas.L_G != 0 else 0.0
                 z_known = None
@@ -501,7 +506,7 @@ class ServoRunner:
             # Only samples of an aligned image lie on one G(z) curve: a residual tilt or shift
             # lowers G as defocus would, and would bias the focus-peak fit. Axes the image cannot
             # resolve are skipped, but not while the coarse-to-fine smoothing is what hides them.
-            self.focus_peak.add(q[2], meas.G, meas.sigma_px)
+            self.focus_peak.add(focus_h, meas.G, meas.sigma_px)
         t3 = time.perf_counter()
         self.last_image = image
         rec = IterationRecord(k, tuple(out.q_dot), tuple(self.pose_error()), eI, abs(meas.e_G), meas.G,
@@ -529,7 +534,7 @@ class ServoRunner:
         if not self.microscope.die_covers_view(self.stage.pose()):
             self._stop("diverged: the die is leaving the field of view")
             return rec
-        self._prev_pred_dG = meas.L_G * (self.stage.pose()[2] - q[2])
+        self._prev_pred_dG = meas.L_G * (self.focus_height(self.stage.pose()) - focus_h)
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
         return rec
@@ -584,11 +589,20 @@ class ServoRunner:
     def _settle_on_peak(self, q: Array) -> None:
         """Last move of a converged hybrid trial: z onto the fitted focus peak, without dither."""
         target = q.copy()
-        target[2] = self._z_peak
+        target[2] += self._z_peak - self.focus_height(q)
         try:
             self.stage.move_to(target)
         except UnreachablePose:
             pass
+
+    def focus_height(self, q: Array) -> float:
+        """The focus coordinate of stage pose ``q`` (m, stage z units): the height in F of the
+        platform point that the desired pose puts at the view centre, offset so that it equals
+        q_z at the desired orientation. The focus-peak fit and the z step of eq. 28 use it rather
+        than q_z: about a pivot away from the view centre (a target off home), a tilt moves the
+        viewed point in depth by the lever arm times the angle (0.05 deg at 3 mm: 2.6 um)."""
+        T = self.stage.geometry.platform_transform(q)
+        return float(T[2, :3] @ self._focus_point_P + T[2, 3]) - self._focus_height_offset
 
     def _pivot_in_camera(self, q: Array) -> Array:
         T = self.microscope.T_cF
@@ -606,7 +620,7 @@ class ServoRunner:
         within = np.abs(recent.mean(axis=0)) <= np.maximum(np.array(rule.tolerance), rule.noise_sigmas * noise)
         if isinstance(self.law, HybridLaw) and not self._handed_over:
             # z is done only once the focus-peak fit is full and the stage sits on its peak.
-            q_z = self.stage.pose()[2]
+            q_z = self.focus_height(self.stage.pose())
             within[2] = (self._z_peak is not None and self.focus_peak.full
                          and self._z_std * self.gradient.m <= rule.peak_converged_std_px
                          and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)

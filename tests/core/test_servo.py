@@ -168,6 +168,33 @@ def test_an_off_home_target_with_little_noise_keeps_the_tilt():
     assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
 
 
+def test_a_target_3_mm_off_home_converges():
+    """Target at x 3, y 1 mm: about the pivot, now 3 mm from the view centre, a tilt moves the
+    viewed point in depth. With the focus-peak fit on the stage's z the tilt wobble moved the
+    peak under it and grew into a 0.6-1.6 deg oscillation (400 iterations, no convergence)."""
+    runner = ServoRunner(scenario_config("paper-compare", desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0)))
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+    assert abs(runner.microscope.view_centre_depth(runner.stage.pose()) - runner.microscope.focus_depth_m) < 0.2e-6
+
+
+def test_focus_height_follows_the_viewed_point_not_the_stage_z():
+    runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
+    q0 = runner.desired_pose
+    depth0 = runner.microscope.view_centre_depth(q0)
+    assert runner.focus_height(q0) == pytest.approx(q0[2], abs=1e-12)
+    for dq in ((0, 0, 2e-6, 0, 0, 0), (0, 0, 0, 0, 1e-3, 0), (0, 0, 0, -1e-3, 0, 0), (0, 0, 1e-6, 5e-4, -5e-4, 1e-3)):
+        q = q0 + np.array(dq)
+        lift = runner.focus_height(q) - q0[2]
+        # the stage looks up the optical axis: a lift of the viewed point is a shorter depth. The
+        # two differ at second order (lever x angle^2, lateral shift x slope: ~1 nm at 1 mrad).
+        assert lift == pytest.approx(depth0 - runner.microscope.view_centre_depth(q), abs=3e-9)
+    # 1 mrad of ry about a pivot 3 mm away lifts the viewed point ~3 um, with q_z unchanged
+    assert abs(runner.focus_height(q0 + np.array([0, 0, 0, 0, 1e-3, 0])) - q0[2]) > 2e-6
+
+
 def test_set_gains_reaches_the_law(small_runner):
     g = Gains(lam=5.0)
     small_runner.set_gains(g)
