@@ -89,18 +89,21 @@ def observable_axes(H: Array, noise_var: float, gate: Array, H_inv: Array | None
     return keep
 
 
-def tilt_gate(gate: Array, noise_var: float, misfit_var: float) -> Array:
-    """The observability gate with rx, ry held to the fit's misfit as well as to the noise.
+def rotation_gate(gate: Array, noise_var: float, misfit_var: float) -> Array:
+    """The observability gate with the rotations held to the fit's misfit as well as to the noise.
 
-    The gate compares an estimate's noise std with ``gate``; rx and ry, which heavy blur makes
-    all but indistinguishable from x and y, are also held back while the image differs from
-    the model (I* blurred and smoothed) by more than noise: their gate shrinks by
-    sqrt(noise_var / misfit_var). With the sensor noise low the gate would otherwise drive the
-    tilts from an estimate made of model error (a target at x 1.5, y 0.5 mm with the noise at
-    0.3: the tilt ran to the stage's limit)."""
+    The gate compares an estimate's noise std with ``gate``; rx, ry, rz are also held back
+    while the image differs from the model (I* blurred and smoothed) by more than noise: their
+    gate shrinks by sqrt(noise_var / misfit_var). Under heavy blur the rotations are estimated
+    from model error rather than noise, and a rate drawn from it runs at the stage's speed limit:
+    with the sensor noise at 0.3 the tilt of a target at x 1.5, y 0.5 mm ran to the stage's limit,
+    and from the paper-6dof start to a target at (-3, -1) mm the rz estimate was -25 to -38 deg
+    against a true error of at most 2 deg and rz ran to its 20 deg limit. The translations are
+    left to the noise gate: x, y and z are what heavy blur still shows (held to the misfit, the
+    intensity-only law no longer converged from 2.8 mm below focus)."""
     out = np.array(gate, float)
     if misfit_var > noise_var > 0:
-        out[3:5] *= np.sqrt(noise_var / misfit_var)
+        out[3:6] *= np.sqrt(noise_var / misfit_var)
     return out
 
 
@@ -203,11 +206,11 @@ class IntensityLaw:
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, iteration: int, noise_var: float,
                 misfit_var: float = 0.0) -> ControlOutput:
         """``misfit_var``: per-pixel variance the least-squares fit leaves unexplained (see
-        :func:`tilt_gate`)."""
+        :func:`rotation_gate`)."""
         gn = self.gains
         H, g = kin.normal_equations(LtL, Lte)
         remaining, std, H_inv = _gauss_newton_estimate(H, g, noise_var)
-        observable = observable_axes(H, noise_var, tilt_gate(gn.gate(), noise_var, misfit_var), H_inv)
+        observable = observable_axes(H, noise_var, rotation_gate(gn.gate(), noise_var, misfit_var), H_inv)
         nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable)
         return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std, observable)
 
@@ -250,7 +253,7 @@ class HybridLaw:
         remaining, std = np.zeros(6), np.zeros(6)
         remaining[ax], std[ax], H_inv = _gauss_newton_estimate(H5, g5, noise_var)
         nu, driven = np.zeros(6), np.ones(6, bool)  # z is G's (eq. 28), always driven
-        driven[ax] = observable_axes(H5, noise_var, tilt_gate(gn.gate(), noise_var, misfit_var)[ax], H_inv)
+        driven[ax] = observable_axes(H5, noise_var, rotation_gate(gn.gate(), noise_var, misfit_var)[ax], H_inv)
         nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), driven[ax])
         q_dot = saturate(kin.stage_rates(nu), self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)

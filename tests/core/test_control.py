@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from core.control import (
     INTENSITY_AXES,
     misfit_variance,
-    tilt_gate,
+    rotation_gate,
     Gains,
     HybridLaw,
     IntensityLaw,
@@ -335,10 +335,10 @@ def test_misfit_variance_is_what_the_fit_leaves_unexplained():
     assert misfit_variance(noisy @ noisy, noisy.size, LtL, L.T @ noisy) == pytest.approx(4.0, rel=0.05)
 
 
-def test_tilt_gate_shrinks_only_rx_ry_and_only_beyond_the_noise():
+def test_rotation_gate_shrinks_only_the_rotations_and_only_beyond_the_noise():
     gate = Gains().gate()
-    np.testing.assert_array_equal(tilt_gate(gate, 2.0, 1.0), gate)
-    np.testing.assert_array_equal(tilt_gate(gate, 2.0, 2.0), gate)
-    shrunk = tilt_gate(gate, 1.0, 4.0)
-    np.testing.assert_allclose(shrunk[3:5], 0.5 * gate[3:5])
-    np.testing.assert_array_equal(np.delete(shrunk, [3, 4]), np.delete(gate, [3, 4]))
+    np.testing.assert_array_equal(rotation_gate(gate, 2.0, 1.0), gate)
+    np.testing.assert_array_equal(rotation_gate(gate, 2.0, 2.0), gate)
+    shrunk = rotation_gate(gate, 1.0, 4.0)
+    np.testing.assert_allclose(shrunk[3:], 0.5 * gate[3:])
+    np.testing.assert_array_equal(shrunk[:3], gate[:3])

@@ -180,6 +180,16 @@ def test_a_target_3_mm_off_home_converges():
     assert abs(runner.microscope.view_centre_depth(runner.stage.pose()) - runner.microscope.focus_depth_m) < 0.2e-6
 
 
+def test_a_far_start_near_the_die_corner_keeps_rz():
+    """paper-6dof start (1.1 mm, 2 deg off) to a target at (-3, -1) mm, 0.35 and 0.25 mm from two
+    die edges: under heavy blur the rz estimate was model error (-25 to -38 deg against a true
+    2 deg) and, gated on noise alone, ran rz to the stage's 20 deg limit."""
+    runner = ServoRunner(scenario_config("paper-6dof", desired=(-3e-3, -1e-3, 0.0, 0.0, 0.0, 0.0)))
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    assert abs(runner.summary()["final_error"]["rz_deg"]) < 0.003
+
+
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
     runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
     q0 = runner.desired_pose
