@@ -12,8 +12,9 @@ from core.servo import ServoRunner
 
 SIZES = ((659, 494), (320, 240))
 """At 320 x 240 the view is 1.6 x 1.2 mm (same 5 µm object pixel): the paper-6dof start, 1.1 mm
-off-axis, is outside its basin and the trial stops after ~40 iterations with the die leaving
-the view, so that median covers the approach only (refine_total_ms is null)."""
+off-axis, is outside its basin and the trial stops unconverged (at 108 iterations, the
+intensity error grown above 3x its minimum), so that median covers the approach only
+(refine_total_ms is null)."""
 
 
 def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
