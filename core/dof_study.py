@@ -235,8 +235,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
     p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
     p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
-                   help="where the intensity-only law builds L_I (default current: at I* the 2° rz start is "
-                        "outside its basin at every m tried)")
+                   help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
+                        "blur, e.g. 377 iterations from 2 mm at m = 15 px/mm, and stalls at m = 17.5-40)")
     p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
     p.add_argument("--workers", type=whole_number(0), default=None,
