@@ -236,7 +236,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
     p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
                    help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
-                        "blur, e.g. 377 iterations from 2 mm at m = 15 px/mm, and stalls at m = 17.5-40)")
+                        "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
+                        "away from focus at m = 40)")
     p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
     p.add_argument("--workers", type=whole_number(0), default=None,
