@@ -351,8 +351,7 @@ class ServoRunner:
         self._view_centre = np.array([0.0, 0.0, depth])
         T_F_view = invert(m.T_cF) @ np.append(self._view_centre, 1.0)
         self._focus_point_P = (invert(self.stage.geometry.platform_transform(self.desired_pose)) @ T_F_view)[:3]
-        self._focus_height_offset = 0.0
-        self._focus_height_offset = self.focus_height(self.desired_pose) - float(self.desired_pose[2])
+        self._focus_height_offset = self._focus_point_height(self.desired_pose) - float(self.desired_pose[2])
         self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
                                               light_compensation=cfg.light_compensation)
         self.gradient = GradientEnergyFeature(self.desired_image, o.defocus_px_per_m,
@@ -601,8 +600,12 @@ class ServoRunner:
         q_z at the desired orientation. The focus-peak fit and the z step of eq. 28 use it rather
         than q_z: about a pivot away from the view centre (a target off home), a tilt moves the
         viewed point in depth by the lever arm times the angle (0.05 deg at 3 mm: 2.6 um)."""
+        return self._focus_point_height(q) - self._focus_height_offset
+
+    def _focus_point_height(self, q: Array) -> float:
+        """Height in F (m) of the platform point the desired pose puts at the view centre."""
         T = self.stage.geometry.platform_transform(q)
-        return float(T[2, :3] @ self._focus_point_P + T[2, 3]) - self._focus_height_offset
+        return float(T[2, :3] @ self._focus_point_P + T[2, 3])
 
     def _pivot_in_camera(self, q: Array) -> Array:
         T = self.microscope.T_cF
