@@ -170,6 +170,18 @@ class Kinematics:
         """Stage pose rates (m/s, rad/s) realising the view-centred twist ``nu``."""
         return np.linalg.solve(self.A, self.T_f @ nu)
 
+    def saturated_stage_rates(self, nu: Array, max_rate: Array) -> Array:
+        """Stage pose rates for ``nu`` saturated as a view-centred twist (:func:`saturate`), then
+        scaled as a whole if the stage must still exceed a speed limit.
+
+        Saturating the stage rates instead would scale a rotation and leave the translation that
+        keeps its centre on the view (lever arm x rate) whole: about a pivot 3.2 mm from the view,
+        a 77 deg/s rz estimate held to 10 deg/s moved the view 134 µm in one step.
+        """
+        q_dot = self.stage_rates(saturate(nu, max_rate))
+        worst = float(np.max(np.abs(q_dot) / max_rate))
+        return q_dot / worst if worst > 1.0 else q_dot
+
 
 @dataclass
 class ControlOutput:
@@ -212,7 +224,7 @@ class IntensityLaw:
         remaining, std, H_inv = _gauss_newton_estimate(H, g, noise_var)
         observable = observable_axes(H, noise_var, rotation_gate(gn.gate(), noise_var, misfit_var), H_inv)
         nu = gated_rate(H, g, gn.lam, gn.mu_at(iteration), observable)
-        return ControlOutput(saturate(kin.stage_rates(nu), self.max_rate), remaining, std, observable)
+        return ControlOutput(kin.saturated_stage_rates(nu, self.max_rate), remaining, std, observable)
 
 
 class HybridLaw:
@@ -255,7 +267,7 @@ class HybridLaw:
         nu, driven = np.zeros(6), np.ones(6, bool)  # z is G's (eq. 28), always driven
         driven[ax] = observable_axes(H5, noise_var, rotation_gate(gn.gate(), noise_var, misfit_var)[ax], H_inv)
         nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), driven[ax])
-        q_dot = saturate(kin.stage_rates(nu), self.max_rate)
+        q_dot = kin.saturated_stage_rates(nu, self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)
         remaining[2] = z_offset_m if np.isfinite(z_offset_m) else 0.0
         return ControlOutput(q_dot, remaining, std, driven)

@@ -236,6 +236,35 @@ def test_eye_to_hand_chain_matches_finite_differences_of_the_die_pose(flat_micro
         np.testing.assert_allclose(kin.stage_rates(nu), q_dot, rtol=1e-9, atol=1e-15)
 
 
+@SETTINGS
+@given(seed=st.integers(0, 10_000), scale=st.sampled_from([1e-4, 1e-2, 1.0, 30.0]))
+def test_saturated_stage_rates_realise_the_group_saturated_view_twist(seed, scale):
+    """The stage moves along the saturated view-centred twist (a positive multiple of it) and
+    within every speed limit, however far the pivot is from the view."""
+    kin = _random_kinematics(seed)
+    nu = np.random.default_rng(seed).standard_normal(6) * scale * np.array([5e-3] * 3 + [0.17] * 3)
+    q_dot = kin.saturated_stage_rates(nu, MAX_RATE)
+    assert np.all(np.abs(q_dot) <= MAX_RATE * (1 + 1e-9))
+    realised = np.linalg.solve(kin.T_f, kin.A @ q_dot)
+    wanted = saturate(nu, MAX_RATE)
+    k = float(realised @ wanted) / float(wanted @ wanted)
+    assert 0 < k <= 1 + 1e-9
+    np.testing.assert_allclose(realised, k * wanted, rtol=1e-7, atol=1e-12 * scale)
+
+
+def test_a_saturated_rotation_keeps_its_centre_on_the_view():
+    """A huge rz estimate about a pivot 3.2 mm from the view: held to the rotation limit, the
+    stage must not keep the whole lever-arm translation that the unsaturated rate needed."""
+    J_n = HexapodGeometry().pose_rate_jacobian(np.zeros(6))
+    kin = Kinematics.at(np.diag([1.0, -1.0, -1.0]), np.array([-3e-3, 1e-3, 0.1]), J_n, np.array([0.0, 0.0, 0.1]))
+    nu = np.array([0.0, 0.0, 0.0, 0.0, 0.0, math.radians(77.0)])
+    realised = np.linalg.solve(kin.T_f, kin.A @ kin.saturated_stage_rates(nu, MAX_RATE))
+    np.testing.assert_allclose(realised[:3], 0.0, atol=1e-12)  # the view centre does not move
+    assert realised[5] == pytest.approx(MAX_RATE[5])
+    stage_side = np.linalg.solve(kin.T_f, kin.A @ saturate(kin.stage_rates(nu), MAX_RATE))
+    assert np.hypot(*stage_side[:2]) > 2e-3  # saturating the stage rates instead: > 2 mm/s at the view
+
+
 # ----------------------------------------------------------------------------------------
 # the laws
 # ----------------------------------------------------------------------------------------
@@ -254,7 +283,7 @@ def test_intensity_law_is_saturated_eq_5_through_the_chain():
     out = IntensityLaw(gains, MAX_RATE).compute(kin, LtL, Lte, 0, 1.0)
     H, g = kin.normal_equations(LtL, Lte)
     nu = -gains.lam * np.linalg.solve(H + gains.mu * np.diag(np.diag(H)), g)
-    np.testing.assert_allclose(out.q_dot, saturate(np.linalg.solve(kin.A, kin.T_f @ nu), MAX_RATE), rtol=1e-8)
+    np.testing.assert_allclose(out.q_dot, kin.saturated_stage_rates(nu, MAX_RATE), rtol=1e-8)
     np.testing.assert_allclose(out.remaining, np.linalg.solve(H, g), rtol=1e-6)
     np.testing.assert_allclose(out.remaining_std, np.sqrt(np.diag(np.linalg.inv(H))), rtol=1e-6)
 
@@ -276,7 +305,7 @@ def test_hybrid_law_ignores_the_vz_column_and_takes_z_from_G():
     H, g = kin.normal_equations(LtL, Lte)
     nu = np.zeros(6)
     nu[ax] = -gains.lam * np.linalg.solve(H[np.ix_(ax, ax)] + gains.mu * np.diag(np.diag(H)[ax]), g[ax])
-    base = saturate(np.linalg.solve(kin.A, kin.T_f @ nu), MAX_RATE)
+    base = kin.saturated_stage_rates(nu, MAX_RATE)
     assert out.q_dot[2] == pytest.approx(base[2] - gains.lam_z * 30e-6, rel=1e-9)
     np.testing.assert_allclose(np.delete(out.q_dot, 2), np.delete(base, 2), rtol=1e-9)
 
