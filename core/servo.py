@@ -613,13 +613,21 @@ class ServoRunner:
 
     def _check_stop(self, out, eI: float) -> bool:
         """Converged when, over the last ``window`` iterations, the mean remaining-error estimate
-        of every axis is within tolerance or within noise (std / sqrt(window))."""
+        of every axis is within tolerance or within noise (std / sqrt(window)).
+
+        While the hybrid dithers z about a fitted focus peak, the estimates scatter by more than
+        the sensor noise predicts (the dither's image changes), and the window mean's std is
+        taken as the larger of the two: at a 0.3 m perspective centre the x, y, rz means hovered
+        at 1-2.5x a noise-only threshold for ~300 iterations (m = 10 px/mm, seed 0: 355
+        iterations, now 216; m = 9, seed 1: the iteration limit, now 99)."""
         rule, k = self.config.stop, self.iteration
         std = out.remaining_std.copy()
         self._remaining.append(out.remaining)
         self._remaining_std.append(std)
         recent = np.array(self._remaining[-rule.window:])
         noise = np.array(self._remaining_std[-rule.window:]).mean(axis=0) / math.sqrt(rule.window)
+        if isinstance(self.law, HybridLaw) and self._z_peak is not None and len(recent) > 1:
+            noise = np.maximum(noise, recent.std(axis=0, ddof=1) / math.sqrt(len(recent)))
         within = np.abs(recent.mean(axis=0)) <= np.maximum(np.array(rule.tolerance), rule.noise_sigmas * noise)
         if isinstance(self.law, HybridLaw) and not self._handed_over:
             # z is done only once the focus-peak fit is full and the stage sits on its peak.

@@ -190,6 +190,18 @@ def test_a_far_start_near_the_die_corner_keeps_rz():
     assert abs(runner.summary()["final_error"]["rz_deg"]) < 0.003
 
 
+def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
+    """m = 9 px/mm, d = 0.3 m, seed 1: with a noise-only stop threshold the x, y, rz means,
+    scattered by the focus dither, stayed just above it and the trial ran to the limit."""
+    cfg = replace(scenario_config("paper-6dof", seed=1, defocus_px_per_m=9e3, projection_distance_m=0.3),
+                  max_iterations=200)
+    runner = ServoRunner(cfg)
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+
+
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
     runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
     q0 = runner.desired_pose
