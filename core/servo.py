@@ -29,6 +29,7 @@ from core.stage import SimulatedHexapod, UnreachablePose
 Method = Literal["hybrid", "intensity"]
 Array = NDArray[np.float64]
 UM, DEG = 1e-6, math.pi / 180.0
+AXIS_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
 UNREFINED_DITHER_PX = 0.016
@@ -640,7 +641,9 @@ class ServoRunner:
                 self._begin_refinement()
             elif self.refining_since is None or k - self.refining_since >= rule.refine_iterations:
                 refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
-                self._stop(f"converged: remaining error within tolerance or noise on every axis{refined}",
+                held = [AXIS_NAMES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
+                unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
+                self._stop(f"converged: remaining error within tolerance or noise on every axis{refined}{unresolved}",
                            converged=True)
                 return True
         if self.photometric.reference_version != self._eI_reference:

@@ -202,6 +202,16 @@ def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
     assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
 
 
+def test_a_convergence_with_held_axes_says_which():
+    """At a 0.6 m perspective centre the image does not resolve the tilt: the trial may stop
+    within noise on every axis, but its reason names the axes it could not drive."""
+    cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=3e3, projection_distance_m=0.6), max_iterations=150)
+    runner = ServoRunner(cfg)
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
+
+
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
     runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
     q0 = runner.desired_pose
