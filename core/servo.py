@@ -24,12 +24,11 @@ from core.features import (MAX_DITHER_SCALE, FocusPeak, FocusSide, GradientEnerg
 from core.geometry import invert, rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.sample import Die, procedural_die
-from core.stage import SimulatedHexapod, UnreachablePose
+from core.stage import AXES, SimulatedHexapod, UnreachablePose
 
 Method = Literal["hybrid", "intensity"]
 Array = NDArray[np.float64]
 UM, DEG = 1e-6, math.pi / 180.0
-AXIS_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
 UNREFINED_DITHER_PX = 0.016
@@ -350,7 +349,7 @@ class ServoRunner:
         depth = self.microscope.focus_depth_m
         self.intrinsics = Intrinsics(o.px, o.px, u0, v0, depth)
         self._view_centre = np.array([0.0, 0.0, depth])
-        T_F_view = invert(m.T_cF) @ np.append(self._view_centre, 1.0)
+        T_F_view = m.T_Fc @ np.append(self._view_centre, 1.0)
         self._focus_point_P = (invert(self.stage.geometry.platform_transform(self.desired_pose)) @ T_F_view)[:3]
         self._focus_height_offset = self._focus_point_height(self.desired_pose) - float(self.desired_pose[2])
         self.photometric = PhotometricFeature(self.desired_image, self.intrinsics, mode=cfg.interaction,
@@ -641,7 +640,7 @@ class ServoRunner:
                 self._begin_refinement()
             elif self.refining_since is None or k - self.refining_since >= rule.refine_iterations:
                 refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
-                held = [AXIS_NAMES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
+                held = [AXES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
                 unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
                 self._stop(f"converged: remaining error within tolerance or noise on every axis{refined}{unresolved}",
                            converged=True)

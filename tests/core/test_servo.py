@@ -20,6 +20,19 @@ SMALL = dict(width_px=320, height_px=240)
 NEAR = (20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01)  # a start offset a few iterations cannot fix
 
 
+def _converged_run(cfg: TrialConfig) -> ServoRunner:
+    """Run ``cfg`` to its end and require convergence."""
+    runner = ServoRunner(cfg)
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    return runner
+
+
+def _assert_within_paper_ivb(err: dict) -> None:
+    """|z|, |rx|, |ry| within the paper's Sec. IV-B accuracy (0.2 µm rounded up, 0.027°, 0.036°)."""
+    assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+
+
 @pytest.fixture(scope="module")
 def compare_trial():
     """Sec. IV-C, hybrid: start 2 mm z and 2 degrees rz from the in-focus desired pose."""
@@ -161,20 +174,14 @@ def test_an_off_home_target_with_little_noise_keeps_the_tilt():
     model error, not noise, and a gate on noise alone drove rx, ry to the stage's limit; held
     to the fit's misfit too, the trial converges."""
     cfg = scenario_config("paper-compare", desired=(1.5e-3, 0.5e-3, 0.0, 0.0, 0.0, 0.0), noise=0.3)
-    runner = ServoRunner(cfg)
-    list(runner.run())
-    assert runner.converged, runner.stop_reason
-    err = runner.summary()["final_error"]
-    assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+    _assert_within_paper_ivb(_converged_run(cfg).summary()["final_error"])
 
 
 def test_a_target_3_mm_off_home_converges():
     """Target at x 3, y 1 mm: about the pivot, now 3 mm from the view centre, a tilt moves the
     viewed point in depth. With the focus-peak fit on the stage's z the tilt wobble moved the
     peak under it and grew into a 0.6-1.6 deg oscillation (400 iterations, no convergence)."""
-    runner = ServoRunner(scenario_config("paper-compare", desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0)))
-    list(runner.run())
-    assert runner.converged, runner.stop_reason
+    runner = _converged_run(scenario_config("paper-compare", desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0)))
     err = runner.summary()["final_error"]
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
     assert abs(runner.microscope.view_centre_depth(runner.stage.pose()) - runner.microscope.focus_depth_m) < 0.2e-6
@@ -184,9 +191,7 @@ def test_a_far_start_near_the_die_corner_keeps_rz():
     """paper-6dof start (1.1 mm, 2 deg off) to a target at (-3, -1) mm, 0.35 and 0.25 mm from two
     die edges: under heavy blur the rz estimate was model error (-25 to -38 deg against a true
     2 deg) and, gated on noise alone, ran rz to the stage's 20 deg limit."""
-    runner = ServoRunner(scenario_config("paper-6dof", desired=(-3e-3, -1e-3, 0.0, 0.0, 0.0, 0.0)))
-    list(runner.run())
-    assert runner.converged, runner.stop_reason
+    runner = _converged_run(scenario_config("paper-6dof", desired=(-3e-3, -1e-3, 0.0, 0.0, 0.0, 0.0)))
     assert abs(runner.summary()["final_error"]["rz_deg"]) < 0.003
 
 
@@ -195,20 +200,14 @@ def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
     scattered by the focus dither, stayed just above it and the trial ran to the limit."""
     cfg = replace(scenario_config("paper-6dof", seed=1, defocus_px_per_m=9e3, projection_distance_m=0.3),
                   max_iterations=200)
-    runner = ServoRunner(cfg)
-    list(runner.run())
-    assert runner.converged, runner.stop_reason
-    err = runner.summary()["final_error"]
-    assert abs(err["z_um"]) < 0.2 and abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036
+    _assert_within_paper_ivb(_converged_run(cfg).summary()["final_error"])
 
 
 def test_a_convergence_with_held_axes_says_which():
     """At a 0.6 m perspective centre the image does not resolve the tilt: the trial may stop
     within noise on every axis, but its reason names the axes it could not drive."""
     cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=3e3, projection_distance_m=0.6), max_iterations=150)
-    runner = ServoRunner(cfg)
-    list(runner.run())
-    assert runner.converged, runner.stop_reason
+    runner = _converged_run(cfg)
     assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
 
 
