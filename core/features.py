@@ -92,6 +92,58 @@ def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int =
     return L.reshape(6, h * w).T
 
 
+@dataclass(frozen=True)
+class DefocusPlane:
+    """A planar reference scene whose defocus the photometric feature models (eqs. 13-15):
+    the plane n . P = c in the camera frame (unit normal n, offset c in m), the focal plane's
+    depth (m) and m of eq. 15 (px of blur per m of defocus)."""
+
+    normal_c: tuple[float, float, float]
+    offset_m: float
+    focus_depth_m: float
+    m_px_per_m: float
+
+
+def plane_depth_rates(plane: DefocusPlane, k: Intrinsics, border: int, shape: tuple[int, int]) -> tuple[NDArray, NDArray]:
+    """(Z - Z_focus, dZ/dt per twist) at each feature pixel of ``shape`` (full frame).
+
+    Z = c / (n . x~) is the depth of the plane point seen at x~ = (x, y, 1). Under the camera
+    twist (v, w) of eq. 8's convention (the camera moves, the scene is still) the plane moves
+    by n' = -w x n, c' = -n . v, so at a fixed pixel Z' = -Z n.v / c + (Z^2 / c) (n x x~) . w.
+    Returns the offsets (N, m) and the rates (N x 6, m per unit twist), rows as L_I's.
+    """
+    h, w = shape[0] - 2 * border, shape[1] - 2 * border
+    x = (np.arange(border, border + w) - k.u0) / k.px
+    y = (np.arange(border, border + h) - k.v0) / k.py
+    X, Y = np.meshgrid(x, y)
+    n, c = np.asarray(plane.normal_c, float), float(plane.offset_m)
+    Z = c / (n[0] * X + n[1] * Y + n[2])
+    rates = np.empty((h, w, 6))
+    rates[..., :3] = (-Z / c)[..., None] * n
+    Z2c = Z * Z / c
+    rates[..., 3] = Z2c * (n[1] - n[2] * Y)
+    rates[..., 4] = Z2c * (n[2] * X - n[0])
+    rates[..., 5] = Z2c * (n[0] * Y - n[1] * X)
+    return (Z - plane.focus_depth_m).ravel(), rates.reshape(-1, 6)
+
+
+def defocus_interaction(reference: NDArray, plane: DefocusPlane, k: Intrinsics, border: int) -> NDArray[np.float32]:
+    """The intensity change the defocus of a planar scene adds to L_I (N x 6, our addition).
+
+    Each pixel's blur variance is sigma^2 = m^2 (Z - Z_f)^2 + const (eq. 15; the optics' own
+    blur adds in quadrature), and a Gaussian blur obeys dI / d(sigma^2 / 2) = Laplacian(I), so
+    dI/dt = m^2 (Z - Z_f) Laplacian(I) dZ/dt. Zero where the reference is in focus (a level
+    target): there defocus changes I only at second order and G (eq. 16) measures it instead.
+    The Laplacian is the 5-point stencil, in float64: the 7-tap derivative filter applied twice
+    passes 2 % of it at w = 2 rad/px, and on the die's pixel-scale texture the image then
+    changed 2.6x as fast with z as modelled, which the LM law's lam dt = 0.8 overshoots.
+    """
+    laplacian = cv2.Laplacian(np.asarray(reference, np.float64), cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REFLECT)
+    offset, rates = plane_depth_rates(plane, k, border, reference.shape)
+    a = plane.m_px_per_m**2 * offset * crop(laplacian, border).ravel()
+    return (a[:, None] * rates).astype(np.float32)
+
+
 def gram(L: NDArray[np.float32], block_rows: int = 4096) -> NDArray[np.float64]:
     """L^T L in float64, accumulated over row blocks small enough to stay in cache."""
     out = np.zeros((L.shape[1], L.shape[1]))
@@ -202,10 +254,28 @@ class PhotometricFeature:
         self.border = border
         self.light_compensation = light_compensation
         self.sharp_desired = np.asarray(desired, np.float32)
-        self.blur_px, self.smoothing_px = -1.0, 0.0
+        self.blur_px, self.smoothing_px, self.sigma_px = -1.0, 0.0, 0.0
         self.reference_version = 0
         """Counts rebuilds of the reference: errors at different scales are not comparable."""
+        self.defocus_plane: DefocusPlane | None = None
+        self._laplacian_source: NDArray[np.float32] | None = None
         self.set_blur(0.0)
+
+    def set_defocus_plane(self, plane: DefocusPlane | None, laplacian_source: NDArray | None = None) -> None:
+        """Model the reference's own defocus in L_I (:func:`defocus_interaction`), or not (None).
+
+        For a tilted target, whose I* is blurred unevenly, L_I of eq. 12 alone sees z and the
+        tilt only through the image scale and keystone, which a microscope barely shows; the
+        change of each pixel's blur is far larger. Applies while the reference is I* itself
+        (no added blur or smoothing). ``laplacian_source``: other frames of the reference
+        scene for the Laplacian. Its centre tap correlates I*'s own noise with e = I - I*, which
+        biased the law's fixed point (0.2 µm in z, 0.028° in rx at a 1.5° rx target); frames
+        with independent noise do not.
+        """
+        self.defocus_plane = plane
+        self._laplacian_source = None if laplacian_source is None else np.asarray(laplacian_source, np.float32)
+        self.blur_px = -1.0  # force the rebuild
+        self.set_blur(self.sigma_px, self.smoothing_px)
 
     def set_blur(self, sigma_px: float, smoothing_px: float = 0.0) -> None:
         """Compare against I* * f_sigma (eq. 13) instead of I*: the defocus-aware reference.
@@ -222,7 +292,7 @@ class PhotometricFeature:
         if (self.blur_px >= 0 and smoothing_px == self.smoothing_px
                 and abs(total - self.blur_px) <= max(0.1 * self.blur_px, 0.15)):
             return
-        self.blur_px, self.smoothing_px = total, smoothing_px
+        self.blur_px, self.smoothing_px, self.sigma_px = total, smoothing_px, sigma_px
         self.reference_version += 1
         # Within ~2 sigma of the frame edge the blurred reference lacks the scene outside the
         # view that defocus blurs into the current image: leave that band out of the feature.
@@ -234,13 +304,22 @@ class PhotometricFeature:
         self._desired_mean = float(self._desired_roi.mean())
         self._moments = LuminanceMoments(*feature_gradient(self.desired, self.border), self.intrinsics, self.border)
         self._L_desired: NDArray[np.float32] | None = None
+        self._defocus_L: NDArray[np.float32] | None = None
+        self._LtL = self._moments.LtL
+        if self.defocus_plane is not None and total == 0.0:
+            source = self.desired if self._laplacian_source is None else self._laplacian_source
+            self._defocus_L = defocus_interaction(source, self.defocus_plane, self.intrinsics, self.border)
+            self._LtL = gram(self.L_desired)
 
     @property
     def L_desired(self) -> NDArray[np.float32]:
-        """L_I (N x 6) of the reference, built on first use (the desired mode needs only its moments)."""
+        """L_I (N x 6) of the reference, built on first use (the desired mode needs only its
+        moments), with the defocus term when one is modelled."""
         if self._L_desired is None:
             m = self._moments
             self._L_desired = luminance_interaction(m.gu, m.gv, self.intrinsics, self.border, cropped=True)
+            if self._defocus_L is not None:
+                self._L_desired += self._defocus_L
         return self._L_desired
 
     @property
@@ -301,12 +380,17 @@ class PhotometricFeature:
             raise ValueError(f"interaction mode {self.mode!r} needs the current image")
         L = luminance_interaction(*feature_gradient(self.compensated(image), self.border), self.intrinsics,
                                   self.border, cropped=True)
+        if self._defocus_L is not None:
+            L += self._defocus_L  # the reference's defocus, for want of the current image's
         return L if self.mode == "current" else 0.5 * (L + self.L_desired)
 
     def normal_equations(self, image: NDArray, e: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
         """(L^T L, L^T e) in float64, 6x6 and 6: all the control law needs of L_I."""
         if self.mode == "desired":
-            return self._moments.LtL, self._moments.Lte(e)
+            Lte = self._moments.Lte(e)
+            if self._defocus_L is not None:
+                Lte = Lte + (e @ self._defocus_L).astype(np.float64)
+            return self._LtL, Lte
         L = self.interaction_matrix(image)
         return gram(L), (e @ L).astype(np.float64)
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
-from core.features import (MAX_DITHER_SCALE, FocusPeak, FocusSide, GradientEnergyFeature,
+from core.features import (MAX_DITHER_SCALE, DefocusPlane, FocusPeak, FocusSide, GradientEnergyFeature,
                            InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import invert, rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
@@ -215,6 +215,16 @@ def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMi
     return SimulatedMicroscope(die, mc)
 
 
+def uses_defocus_term(config: TrialConfig) -> bool:
+    """Whether the trial's L_I models a tilted target's defocus (:class:`core.features.DefocusPlane`)."""
+    return config.method == "hybrid" and config.defocus_aware
+
+
+def max_target_blur_px(config: TrialConfig) -> float:
+    """The corner blur (px) up to which ``config``'s law accepts a tilted target."""
+    return MAX_TARGET_BLUR_PX if uses_defocus_term(config) else MAX_TARGET_BLUR_PX_WITHOUT_DEFOCUS_TERM
+
+
 class UnusablePose(UnreachablePose):
     """A pose a trial cannot use: beyond the stage's reach, the die off the view, or too slanted
     a target. Its message is the reason alone."""
@@ -224,15 +234,21 @@ class UnusablePose(UnreachablePose):
         self.args = (reason,)
 
 
-MAX_TARGET_BLUR_PX = 1.5
+MAX_TARGET_BLUR_PX = 4.0
 """Largest blur (px, eq. 15) a desired pose may leave at the view's corners with the centre in
-focus (about 1.3° of ry or 1.7° of rx at 40 px/mm): measured, tilts up to 1.5 px converge
-within the paper's bounds, while at 1.95 px (ry 1.7°) rx ends 0.09° off."""
+focus (about 3.45° of ry or 4.6° of rx at 40 px/mm) when L_I models the target's defocus (the
+hybrid, defocus-aware). Measured from the paper-6dof and paper-compare starts, seeds 0-1: at 4 px
+every trial met the paper's bounds (|z| <= 0.017 µm, |rx|, |ry| <= 0.0024°, 65-111 iterations);
+at 6-7 px they still did, but in up to 345 iterations and with rx up to 0.018°."""
+MAX_TARGET_BLUR_PX_WITHOUT_DEFOCUS_TERM = 1.5
+"""The same limit for laws whose L_I lacks the defocus term (the intensity-only baseline, or the
+hybrid with ``defocus_aware`` off): at 1.95 px (ry 1.7°) rx ended 0.09° off."""
 TILTED_TARGET_BLUR_PX = 0.1
 """A desired pose whose view blurs by more than this at its corners (px of blur, eq. 15) is
 'tilted': only a band of its desired image is in focus, so G peaks wherever the most textured
 band is sharpest, not at the desired z (1 µm off at 0.5°, no convergence at 1°, measured).
-Near such a target the hybrid hands z, and the other axes, to the 6-DoF intensity law."""
+Near such a target the hybrid hands z, and the other axes, to the 6-DoF intensity law, whose
+L_I then models the change of each pixel's blur (:func:`core.features.defocus_interaction`)."""
 HANDOVER_SIGMA_PX = (1.0, 4.0)
 """(hand over below, take back above): G's blur estimate between which a tilted target's z
 passes from G to intensity and back."""
@@ -263,7 +279,7 @@ class ServoRunner:
             optics = replace(m.config.optics, projection_distance_m=d)
             m = SimulatedMicroscope(m.die, replace(m.config, optics=optics), pivot_m=m.pivot_m)
         for pose, role in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
-            why = self.pose_problem(pose, role, m, config.defocus_px_per_m)
+            why = self.pose_problem(pose, role, m, config.defocus_px_per_m, config)
             if why:
                 raise UnusablePose(pose, why)
         self.config, self.microscope = config, m
@@ -298,23 +314,24 @@ class ServoRunner:
         self.trajectory: list[Array] = []
 
     def pose_problem(self, pose: Array, role: str = "desired", microscope: SimulatedMicroscope | None = None,
-                     m_px_per_m: float | None = None) -> str:
+                     m_px_per_m: float | None = None, config: TrialConfig | None = None) -> str:
         """Why ``pose`` (m, rad) cannot be a trial's ``role`` ("desired" or "start") pose, or "".
 
         Beyond the stage's reach, the die must fill the view (the image needs it), and a
         desired pose may tilt the die only so far that, with the view centre in focus, its
-        corners blur by at most :data:`MAX_TARGET_BLUR_PX`."""
+        corners blur by at most :func:`max_target_blur_px` of ``config`` (the trial's own by default)."""
         m = microscope or self.microscope
+        limit = max_target_blur_px(config or self.config)
         ok, why = self.stage.geometry.reachable(pose, self.stage.limits)
         if not ok:
             return f"{role} pose is outside the stage's reach: {why}"
         if not m.die_covers_view(pose):
             return f"at the {role} pose the die would not fill the microscope's field of view"
         blur = (m_px_per_m or m.config.optics.defocus_px_per_m) * m.view_depth_spread_m(pose)
-        if role == "desired" and blur > MAX_TARGET_BLUR_PX:
+        if role == "desired" and blur > limit:
             return (f"the desired pose tilts the die so far that, with the view centre in focus, the "
-                    f"view's corners blur by {blur:.2f} px (at most {MAX_TARGET_BLUR_PX:g} px: the focus "
-                    "cue cannot place z on so slanted a target)")
+                    f"view's corners blur by {blur:.2f} px (at most {limit:g} px: beyond it this law is "
+                    "not known to reach so slanted a target within the paper's accuracy)")
         return ""
 
     def set_desired(self, pose: Array, move_back: bool = True) -> None:
@@ -327,18 +344,28 @@ class ServoRunner:
         self.stage.move_to(pose)
         self.desired_pose = self.stage.pose()
         self.microscope.focus_at(self.desired_pose)
-        frames = [self.microscope.render(self.desired_pose).astype(np.float32) for _ in range(self.config.desired_frames)]
-        self.desired_image = np.mean(frames, axis=0).astype(np.float32)
+        self.desired_image = self._desired_mean_frame()
         self._build_features()
         if move_back:
             self.stage.move_to(here)
         self.T_cD_desired = self.microscope.die_in_camera(self.desired_pose)
         self._target_depth_spread_m = self.microscope.view_depth_spread_m(self.desired_pose)
+        if uses_defocus_term(self.config) and self.target_blur_px > TILTED_TARGET_BLUR_PX:
+            # Near a tilted target the intensity law drives z and the tilt: give it their blur cue.
+            n = self.T_cD_desired[:3, 2]
+            plane = DefocusPlane(tuple(n), float(n @ self.T_cD_desired[:3, 3]), self.microscope.focus_depth_m,
+                                 self.microscope.config.optics.defocus_px_per_m)
+            self.photometric.set_defocus_plane(plane, self._desired_mean_frame())
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
+
+    def _desired_mean_frame(self) -> NDArray[np.float32]:
+        """The mean of ``desired_frames`` frames grabbed at the desired pose."""
+        frames = [self.microscope.render(self.desired_pose).astype(np.float32) for _ in range(self.config.desired_frames)]
+        return np.mean(frames, axis=0).astype(np.float32)
 
     def _build_features(self) -> None:
         m, cfg = self.microscope, self.config

@@ -91,7 +91,9 @@ def test_desired_outside_the_stage_travel():
 
 
 def test_too_slanted_a_target_or_a_view_off_the_die_is_refused():
-    line, _ = _assert_usage_error(["trial", "--desired=0,0,0,3,0,0", "--json"])
+    line, _ = _assert_usage_error(["trial", "--desired=0,0,0,5,0,0", "--json"])
+    assert "corners blur by 4.32 px" in line and "at most 4 px" in line
+    line, _ = _assert_usage_error(["trial", "--desired=0,0,0,3,0,0", "--method=intensity", "--json"])
     assert "corners blur by 2.59 px" in line and "at most 1.5 px" in line
     line, _ = _assert_usage_error(["trial", "--desired=2000,-1500,1000,0,0,0", "--json"])
     assert "would not fill the microscope's field of view" in line

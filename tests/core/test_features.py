@@ -14,6 +14,7 @@ from core.defocus import gaussian_blur
 from core.features import (
     DERIVATIVE_NOISE_GAIN,
     DefocusModel,
+    DefocusPlane,
     FocusPeak,
     FocusSide,
     GradientEnergyFeature,
@@ -21,16 +22,21 @@ from core.features import (
     LuminanceMoments,
     PhotometricFeature,
     crop,
+    defocus_interaction,
     feature_gradient,
     gradient_energy,
     image_gradient,
     luminance_interaction,
+    plane_depth_rates,
     spatial_dG_dsigma,
 )
+from core.geometry import rotation_from_rotvec
 from core.servo import TrialConfig, build_microscope
 
 H, W = 240, 320
 M_PX_PER_M = 40e3  # Optics.defocus_px_per_m
+K_MICRO = Intrinsics(px=20000.0, py=20000.0, u0=W / 2, v0=H / 2, depth_m=0.1)
+K_WIDE = Intrinsics(px=260.0, py=240.0, u0=150.0, v0=130.0, depth_m=0.5)  # the x y terms matter
 
 
 def _smooth_random(seed: int = 1, blur: float = 2.0) -> np.ndarray:
@@ -102,13 +108,16 @@ def test_gradient_energy_is_mean_squared_gradient_over_feature_pixels(smooth_ran
 # L_I (eqs. 8-12) against brightness constancy
 # ----------------------------------------------------------------------------------------
 
-def _scene(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Smooth analytic image (pixel coordinates u = column, v = row): periods >= 300 px so that
-    the 7-tap filter's gain error (about 0.5 w^2) stays near 1e-4."""
-    return (128.0
-            + 40.0 * np.sin(2 * np.pi * (u / 347.0 + v / 419.0) + 0.3)
-            + 30.0 * np.cos(2 * np.pi * (u / 389.0 - v / 307.0))
-            + 50.0 * np.exp(-((u - 140.0) ** 2 + (v - 100.0) ** 2) / (2 * 55.0**2)))
+def _scene(u: np.ndarray, v: np.ndarray, sigma: float = 0.0) -> np.ndarray:
+    """Smooth analytic image (pixel coordinates u = column, v = row), blurred analytically by a
+    Gaussian of std ``sigma`` px: periods >= 300 px so that the 7-tap filter's gain error (about
+    0.5 w^2) stays near 1e-4."""
+    out = np.full(np.broadcast(u, v).shape, 128.0)
+    for amp, a, b, phase in ((40.0, 1 / 347.0, 1 / 419.0, 0.3), (30.0, 1 / 389.0, -1 / 307.0, 0.5 * np.pi)):
+        w2 = (2 * np.pi) ** 2 * (a * a + b * b)
+        out += amp * np.exp(-0.5 * sigma**2 * w2) * np.sin(2 * np.pi * (a * u + b * v) + phase)
+    s2 = 55.0**2 + sigma**2
+    return out + 50.0 * 55.0**2 / s2 * np.exp(-((u - 140.0) ** 2 + (v - 100.0) ** 2) / (2 * s2))
 
 
 def _Lx(x, y, Z):
@@ -143,6 +152,67 @@ def test_luminance_interaction_matches_brightness_constancy(k):
         rel = np.linalg.norm(L[:, c] - fd.ravel()) / np.linalg.norm(fd)
         errors.append(rel)
     assert max(errors) <= 1e-3, errors
+
+
+# ----------------------------------------------------------------------------------------
+# The defocus term of L_I for a planar, defocused reference (eqs. 13-15)
+# ----------------------------------------------------------------------------------------
+
+TILTED_PLANE = DefocusPlane(normal_c=tuple(rotation_from_rotvec(np.array([0.01, -0.02, 0.0])) @ [0.0, 0.0, -1.0]),
+                            offset_m=-0.1, focus_depth_m=0.1 - 20e-6, m_px_per_m=M_PX_PER_M)
+
+
+@pytest.mark.parametrize("k", [K_MICRO, K_WIDE], ids=["microscope", "wide-angle"])
+def test_plane_depth_rates_match_finite_differences(k):
+    """dZ/dt at a fixed pixel equals the central difference of the plane's depth there after the
+    camera moves by +-h along each twist component (the scene still)."""
+    border = 10
+    offset, rates = plane_depth_rates(TILTED_PLANE, k, border, (H, W))
+    x = (np.arange(border, W - border) - k.u0) / k.px
+    y = (np.arange(border, H - border) - k.v0) / k.py
+    X, Y = (a.ravel() for a in np.meshgrid(x, y))
+    rays = np.stack([X, Y, np.ones_like(X)])
+    n, c = np.asarray(TILTED_PLANE.normal_c), TILTED_PLANE.offset_m
+
+    def depth_after(twist):  # camera displaced by (R, t): points in the new frame are R^T (P - t)
+        R, t = rotation_from_rotvec(twist[3:]), twist[:3]
+        return (c - n @ t) / ((R.T @ n) @ rays)
+
+    np.testing.assert_allclose(offset, c / (n @ rays) - TILTED_PLANE.focus_depth_m, rtol=1e-12)
+    for col in range(6):
+        h = 1e-7 if col < 3 else 1e-7 / k.depth_m
+        step = np.zeros(6)
+        step[col] = h
+        fd = (depth_after(step) - depth_after(-step)) / (2 * h)
+        assert np.linalg.norm(rates[:, col] - fd) <= 1e-6 * np.linalg.norm(fd) + 1e-12, col
+
+
+def test_defocus_interaction_matches_finite_differences_of_the_blur():
+    """For a level plane 60 µm beyond focus (blur 2.4 px plus the optics' 0.6 px), each column
+    equals dI/dZ (central difference of the analytically blurred :func:`_scene` over the depth)
+    times that pixel's dZ/dt: the chain of eq. 15 and the heat equation dI/d(sigma^2/2) = Laplacian."""
+    border, sigma_optics, depth = 10, 0.6, 0.1 + 60e-6
+    plane = DefocusPlane((0.0, 0.0, -1.0), -depth, 0.1, M_PX_PER_M)
+
+    def image(z: float) -> np.ndarray:
+        return _scene(uu, vv, float(np.hypot(sigma_optics, M_PX_PER_M * (z - 0.1))))
+
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    D = defocus_interaction(image(depth).astype(np.float32), plane, K_MICRO, border)
+    assert D.shape == ((H - 2 * border) * (W - 2 * border), 6) and D.dtype == np.float32
+    h = 1e-7
+    dI_dZ = crop((image(depth + h) - image(depth - h)) / (2 * h), border).ravel()
+    _, rates = plane_depth_rates(plane, K_MICRO, border, (H, W))
+    for col in (2, 3, 4):  # vz, wx, wy: a level plane's depth ignores vx, vy and wz
+        fd = dI_dZ * rates[:, col]
+        assert np.linalg.norm(D[:, col] - fd) <= 1e-3 * np.linalg.norm(fd), col
+    np.testing.assert_allclose(D[:, [0, 1, 5]], 0.0, atol=1e-9 * np.abs(D).max())
+
+
+def test_defocus_term_is_zero_for_a_reference_in_focus(smooth_random):
+    """A level plane in focus: defocus changes I only at second order, so L_I is eq. 12's alone."""
+    plane = DefocusPlane((0.0, 0.0, -1.0), -0.1, 0.1, M_PX_PER_M)
+    assert np.abs(defocus_interaction(smooth_random, plane, K_MICRO, 10)).max() == 0.0
 
 
 def test_luminance_interaction_row_order_is_row_major():
@@ -396,8 +466,6 @@ def test_step_limit(distance, probe):
 # PhotometricFeature (eqs. 6-12)
 # ----------------------------------------------------------------------------------------
 
-K_MICRO = Intrinsics(px=20000.0, py=20000.0, u0=W / 2, v0=H / 2, depth_m=0.1)
-
 
 @pytest.fixture(scope="module")
 def pair(microscope):
@@ -429,6 +497,35 @@ def test_normal_equations_equal_naive_products(pair, mode):
     np.testing.assert_allclose(LtL, L.T @ L, rtol=1e-5, atol=1e-9 * np.abs(L.T @ L).max())
     np.testing.assert_allclose(Lte, L.T @ e.astype(np.float64), rtol=1e-4, atol=1e-6 * np.abs(L.T @ e).max())
     assert LtL.dtype == np.float64 and Lte.dtype == np.float64 and LtL.shape == (6, 6) and Lte.shape == (6,)
+
+
+@pytest.mark.parametrize("mode", ["desired", "current", "mean"])
+def test_defocus_plane_adds_its_term_to_the_normal_equations(pair, mode):
+    """With a defocus plane L = L_I + D (D from the Laplacian source's frames, not I*'s), in
+    every mode; blurring the reference drops D, and None removes it."""
+    desired, current = pair
+    source = gaussian_blur(desired, 1.0)  # a Laplacian unlike I*'s: shows which image D comes from
+    f = PhotometricFeature(desired, K_MICRO, mode=mode)
+    f.set_defocus_plane(TILTED_PLANE, source)
+    e = f.error(current)
+    LtL, Lte = f.normal_equations(current, e)
+    D = defocus_interaction(source, TILTED_PLANE, K_MICRO, 10).astype(np.float64)
+    assert np.abs(D).max() > 0
+    L_des = luminance_interaction(*image_gradient(desired), K_MICRO, 10).astype(np.float64) + D
+    L_cur = luminance_interaction(*image_gradient(current.astype(np.float32)), K_MICRO, 10).astype(np.float64) + D
+    L = {"desired": L_des, "current": L_cur, "mean": 0.5 * (L_des + L_cur)}[mode]
+    np.testing.assert_allclose(f.interaction_matrix(current), L, rtol=1e-5, atol=1e-5 * np.abs(L).max())
+    np.testing.assert_allclose(LtL, L.T @ L, rtol=1e-4, atol=1e-8 * np.abs(L.T @ L).max())
+    np.testing.assert_allclose(Lte, L.T @ e.astype(np.float64), rtol=1e-4, atol=1e-5 * np.abs(L.T @ e).max())
+    plain = PhotometricFeature(desired, K_MICRO, mode=mode)
+    f.set_blur(2.0)
+    plain.set_blur(2.0)
+    np.testing.assert_array_equal(f.normal_equations(current, f.error(current))[0],
+                                  plain.normal_equations(current, plain.error(current))[0])
+    f.set_blur(0.0)
+    f.set_defocus_plane(None)
+    plain.set_blur(0.0)
+    np.testing.assert_array_equal(f.normal_equations(current, e)[0], plain.normal_equations(current, e)[0])
 
 
 @pytest.mark.parametrize("k", [K_MICRO, Intrinsics(px=260.0, py=240.0, u0=150.0, v0=130.0, depth_m=0.5)],

@@ -267,17 +267,22 @@ def test_unreachable_start_is_refused():
 def test_unusable_poses_are_refused_and_leave_the_trial_intact(small_runner):
     r = small_runner
     before = (r.config, r.stage.pose().copy(), r.desired_pose.copy())
-    slanted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(3.0), 0.0])  # 320x240: 1.6 mm wide
+    slanted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(8.0), 0.0])  # 320x240, 1.6 mm wide: 4.5 px
     assert "blur by" in r.pose_problem(slanted) and r.pose_problem(slanted, "start") == ""
     assert "field of view" in r.pose_problem(np.array([0.0, 2.0e-3, 0, 0, 0, 0]), "start")
-    with pytest.raises(UnreachablePose, match="at most 1.5 px"):
+    with pytest.raises(UnreachablePose, match="at most 4 px"):
         r.set_desired(slanted)
+    # without the defocus term in L_I a law takes tilts up to 1.5 px only (ry 3°: 1.7 px)
+    tilted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(3.0), 0.0])
+    assert r.pose_problem(tilted) == ""
+    for other in (replace(r.config, method="intensity"), replace(r.config, defocus_aware=False)):
+        assert "at most 1.5 px" in r.pose_problem(tilted, config=other)
     with pytest.raises(UnreachablePose, match="field of view"):
         r.reset(replace(r.config, start_offset=(0.0, 2.0e-3, 0.0, 0.0, 0.0, 0.0)))
     assert r.config == before[0] and np.array_equal(r.stage.pose(), before[1])
     assert np.array_equal(r.desired_pose, before[2])
     # the limit is in px of blur: a deeper depth of field accepts the same tilt
-    assert r.pose_problem(slanted, microscope=r.microscope, m_px_per_m=10e3) == ""
+    assert r.pose_problem(slanted, microscope=r.microscope, m_px_per_m=20e3) == ""
 
 
 @pytest.mark.parametrize("desired_deg", [(1.0, 0.0), (0.0, -1.3)])
@@ -294,6 +299,21 @@ def test_a_tilted_target_is_reached_by_handing_z_to_intensity(desired_deg):
     err = runner.summary()["final_error"]
     assert abs(err["z_um"]) < 0.2 and abs(err["x_um"]) < 0.2 and abs(err["y_um"]) < 0.2
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
+
+
+@pytest.mark.parametrize("scenario, desired_deg", [("paper-6dof", (0.0, 1.2)), ("paper-compare", (1.5, 0.0))])
+def test_a_tilted_target_is_reached_through_its_blur(scenario, desired_deg):
+    """Near a tilted target L_I carries the change of each pixel's blur (the defocus term),
+    built from frames other than I*'s. Without the term the ry 1.2° target ended 0.42 µm off
+    in z and 0.024° in rx; with the Laplacian from I*'s own frames the rx 1.5° one stalled at
+    z 0.19 µm, rx -0.028° (seed 0, both measured)."""
+    desired = (0.0, 0.0, 0.0, np.deg2rad(desired_deg[0]), np.deg2rad(desired_deg[1]), 0.0)
+    runner = ServoRunner(scenario_config(scenario, desired=desired))
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["z_um"]) < 0.03, err
+    assert max(abs(err["rx_deg"]), abs(err["ry_deg"])) < 0.003 and abs(err["rz_deg"]) < 0.003, err
 
 
 # ----------------------------------------------------------------------------------------

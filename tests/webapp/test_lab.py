@@ -143,14 +143,14 @@ def test_unreachable_target_is_clamped_with_a_notice(fresh):
 
 
 def test_too_slanted_a_target_is_clamped_to_the_blur_limit(fresh):
-    """rx 5° would blur the view's corners by 4.3 px with its centre in focus; the target stops
-    where they blur by 1.5 px (about 1.7°, the 659x494 view's half height being 1.235 mm)."""
+    """rx 6° would blur the view's corners by 5.2 px with its centre in focus; the target stops
+    where they blur by 4 px (about 4.6°, the 659x494 view's half height being 1.235 mm)."""
     lab = fresh
-    lab.post(SetDesiredAxis(3, math.radians(5.0)))
+    lab.post(SetDesiredAxis(3, math.radians(6.0)))
     s = lab.sync()
     assert s.desired_origin == "clamp" and last_notice(s).title == "Target clamped"
     assert "blur by" in last_notice(s).body
-    assert math.radians(1.6) < s.desired_pose[3] < math.radians(1.75)
+    assert math.radians(4.5) < s.desired_pose[3] < math.radians(4.7)
 
 
 def test_bad_values_are_refused_and_the_thread_survives(fresh):
