@@ -545,8 +545,13 @@ class GradientEnergyFeature:
     def _energy(self, image: NDArray, mean_grey: float) -> float:
         if image.dtype == np.uint8 and _saturated(roi := crop(image, self.border)):
             return self._unsaturated_energy(image, roi)
-        scale = self._desired_mean / max(mean_grey, 1e-6) if self.light_compensation else 1.0
-        return scale**2 * (gradient_energy(image, self.border) - DERIVATIVE_NOISE_GAIN * self._noise_var(mean_grey))
+        return self._compensated_energy(gradient_energy(image, self.border), mean_grey, self._desired_mean)
+
+    def _compensated_energy(self, g_mean: float, mean_grey: float, desired_mean_grey: float) -> float:
+        """A mean of g over some pixels less its expected noise, light-scaled to I*'s level
+        (s = desired mean / mean, G by s^2) when light compensation is on."""
+        scale = desired_mean_grey / max(mean_grey, 1e-6) if self.light_compensation else 1.0
+        return scale**2 * (g_mean - DERIVATIVE_NOISE_GAIN * self._noise_var(mean_grey))
 
     def _unsaturated_energy(self, image: NDArray[np.uint8], roi: NDArray[np.uint8]) -> float:
         """G of a frame with pixels clipped at 255, in the units of an unclipped one.
@@ -569,10 +574,8 @@ class GradientEnergyFeature:
         gu, gv = feature_gradient(image, self.border)
         g = gu * gu + gv * gv
         mask = usable.astype(np.uint8)
-        lit_mean = cv2.mean(roi, mask)[0]
-        desired_lit_mean = cv2.mean(crop(self._desired, self.border), mask)[0]
-        scale = desired_lit_mean / max(lit_mean, 1e-6) if self.light_compensation else 1.0
-        G = scale**2 * (cv2.mean(g, mask)[0] - DERIVATIVE_NOISE_GAIN * self._noise_var(lit_mean))
+        G = self._compensated_energy(cv2.mean(g, mask)[0], cv2.mean(roi, mask)[0],
+                                     cv2.mean(crop(self._desired, self.border), mask)[0])
         G_star = cv2.mean(self._desired_g, mask)[0] - self._desired_noise_floor
         return self.G_desired * G / max(G_star, 1e-12)
 

@@ -41,8 +41,8 @@ import numpy as np
 from core.arguments import whole_number
 from core.scenarios import offsets_from_um_deg, scenario_config, z_sweep
 from core.servo import DEG, UM, IterationRecord, ServoRunner, TrialConfig, build_microscope
+from core.stage import AXES
 
-AXES = ("x", "y", "z", "rx", "ry", "rz")
 ERROR_KEYS = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
 AXIS_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 

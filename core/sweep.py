@@ -51,9 +51,8 @@ import numpy as np
 from core.arguments import finite_number, whole_number
 from core.sample import DieSpec, procedural_die
 from core.servo import POSE_UNITS, ServoRunner, TrialConfig, use_second_core
-from core.stage import StageLimits, UnreachablePose
+from core.stage import AXES, StageLimits, UnreachablePose
 
-AXES = ("x", "y", "z", "rx", "ry", "rz")
 UNITS = ("um", "um", "um", "deg", "deg", "deg")
 START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
 ERROR_COLUMNS = tuple(f"err_{a}_{u}" for a, u in zip(AXES, UNITS))
