@@ -127,20 +127,26 @@ def plane_depth_rates(plane: DefocusPlane, k: Intrinsics, border: int, shape: tu
     return (Z - plane.focus_depth_m).ravel(), rates.reshape(-1, 6)
 
 
-def defocus_interaction(reference: NDArray, plane: DefocusPlane, k: Intrinsics, border: int) -> NDArray[np.float32]:
-    """The intensity change the defocus of a planar scene adds to L_I (N x 6, our addition).
+def defocus_laplacian(reference: NDArray, m_px_per_m: float, border: int) -> NDArray[np.float64]:
+    """m^2 Laplacian(I) per feature pixel (grey per m^2 of defocus variance): by the heat equation
+    dI / d(sigma^2 / 2) = Laplacian(I) of a Gaussian blur and eq. 15's sigma = m |Z - Z_f|,
+    dI/dZ = m^2 (Z - Z_f) Laplacian(I) (the optics' own blur adds to sigma^2 in quadrature).
 
-    Each pixel's blur variance is sigma^2 = m^2 (Z - Z_f)^2 + const (eq. 15; the optics' own
-    blur adds in quadrature), and a Gaussian blur obeys dI / d(sigma^2 / 2) = Laplacian(I), so
-    dI/dt = m^2 (Z - Z_f) Laplacian(I) dZ/dt. Zero where the reference is in focus (a level
-    target): there defocus changes I only at second order and G (eq. 16) measures it instead.
     The Laplacian is the 5-point stencil, in float64: the 7-tap derivative filter applied twice
     passes 2 % of it at w = 2 rad/px, and on the die's pixel-scale texture the image then
     changed 2.6x as fast with z as modelled, which the LM law's lam dt = 0.8 overshoots.
     """
     laplacian = cv2.Laplacian(np.asarray(reference, np.float64), cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REFLECT)
+    return m_px_per_m**2 * crop(laplacian, border).ravel()
+
+
+def defocus_interaction(reference: NDArray, plane: DefocusPlane, k: Intrinsics, border: int) -> NDArray[np.float32]:
+    """The intensity change the defocus of a planar scene adds to L_I (N x 6, our addition):
+    m^2 (Z - Z_f) Laplacian(I) dZ/dt per pixel (:func:`defocus_laplacian`, :func:`plane_depth_rates`).
+    Zero where the reference is in focus (a level target): there defocus changes I only at
+    second order and G (eq. 16) measures it instead."""
     offset, rates = plane_depth_rates(plane, k, border, reference.shape)
-    a = plane.m_px_per_m**2 * offset * crop(laplacian, border).ravel()
+    a = defocus_laplacian(reference, plane.m_px_per_m, border) * offset
     return (a[:, None] * rates).astype(np.float32)
 
 
