@@ -374,6 +374,12 @@ class SimulatedMicroscope:
         """One call: stage pose (m, rad) in, 659x494 uint8 image out."""
         return self.expose(self.defocused_albedo(self.die_in_camera(q)))
 
+    def render_frames(self, q: NDArray[np.float64], n: int) -> list[NDArray[np.uint8]]:
+        """``n`` frames at one stage pose, as ``n`` calls of :meth:`render` give them (the same
+        noise draws in the same order), the scene defocused once."""
+        albedo = self.defocused_albedo(self.die_in_camera(q))
+        return [self.expose(albedo) for _ in range(n)]
+
     def noise_std_grey(self, grey: NDArray) -> NDArray:
         """Expected noise std (grey levels) at a mean grey level: photon transfer plus 8-bit quantisation."""
         s = self.config.sensor

@@ -364,8 +364,8 @@ class ServoRunner:
 
     def _desired_mean_frame(self) -> NDArray[np.float32]:
         """The mean of ``desired_frames`` frames grabbed at the desired pose."""
-        frames = [self.microscope.render(self.desired_pose).astype(np.float32) for _ in range(self.config.desired_frames)]
-        return np.mean(frames, axis=0).astype(np.float32)
+        frames = self.microscope.render_frames(self.desired_pose, self.config.desired_frames)
+        return np.mean(np.asarray(frames, np.float32), axis=0, dtype=np.float32)
 
     def _build_features(self) -> None:
         m, cfg = self.microscope, self.config

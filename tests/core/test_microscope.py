@@ -44,6 +44,17 @@ def test_render_is_deterministic_for_a_seed(flat_die):
     assert np.any(a.render(q) != first)  # successive frames get fresh noise
 
 
+def test_render_frames_are_the_frames_render_gives():
+    """n frames at one pose: the same images, noise draws and order as n render() calls."""
+    m = build_microscope(TrialConfig(noise=1.0, width_px=SMALL_W, height_px=SMALL_H, seed=5))
+    q = _pose(z=30e-6, ry=np.deg2rad(2.0))
+    frames = m.render_frames(q, 3)
+    m.reseed(5)
+    for frame in frames:
+        np.testing.assert_array_equal(frame, m.render(q))
+    assert np.any(frames[0] != frames[1])
+
+
 @pytest.fixture(scope="module")
 def sensor_microscope(flat_die):
     """One 320x240 microscope over the uniform die; tests set light_level / noise_scale."""
