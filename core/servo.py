@@ -86,6 +86,13 @@ class StopRule:
     """The divergence test compares e_I^2 with ``divergence_ratio`` times its minimum, but never
     with less than this (grey levels^2, an RMS of 1 grey level): with the sensor noise off the
     minimum falls to the quantisation's ~0.2 and the focus dither alone would triple it."""
+    drift_window: int = 100
+    drift_G_drop: float = 0.2
+    drift_min_um: float = 100.0
+    """Divergence by defocus: over the last ``drift_window`` iterations the stage's z moved one
+    way by more than ``drift_min_um`` and G (eq. 17) fell by more than ``drift_G_drop`` (the
+    means of the window's first and last tenths). The intensity-only law from the paper-compare
+    start drifts away from focus that way, ever faster (0.7 to 2.8 µm per iteration)."""
     refine_iterations: int = 24
     """Once the tests above first pass, keep servoing this many iterations at ``refine_gain``
     before declaring convergence (0 = stop at once)."""
@@ -679,7 +686,31 @@ class ServoRunner:
         if self._diverging_streak >= rule.divergence_window:
             self._stop(f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
             return True
+        drift = self._defocus_drift()
+        if drift:
+            self._stop(f"diverged: {drift}")
+            return True
         return False
+
+    def _defocus_drift(self) -> str:
+        """Why the die is drifting out of focus (:attr:`StopRule.drift_window`), or ""."""
+        rule = self.config.stop
+        n = rule.drift_window
+        if len(self.records) < n or self.records[-n].light_level != self.records[-1].light_level:
+            return ""
+        window = self.records[-n:]
+        z = np.array([r.pose[2] for r in window]) / UM
+        steps = np.diff(z)
+        moved = z[-1] - z[0]
+        if abs(moved) <= rule.drift_min_um or np.any(steps * np.sign(moved) < 0):
+            return ""
+        tenth = max(n // 10, 1)
+        G = np.array([r.G_per_pixel for r in window])
+        before, after = float(G[:tenth].mean()), float(G[-tenth:].mean())
+        if not (before > 0 and after < (1.0 - rule.drift_G_drop) * before):
+            return ""
+        return (f"the die is drifting out of focus: over {n} iterations z moved {abs(moved):.0f} µm "
+                f"{'up' if moved > 0 else 'down'} and G fell by {100 * (1 - after / before):.0f} %")
 
     def run(self) -> Iterator[IterationRecord]:
         while not self.done:

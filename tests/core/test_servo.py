@@ -119,6 +119,20 @@ def test_intensity_only_fails_from_heavy_blur():
     assert runner.records[0].sigma_px > 100  # it started heavily blurred
 
 
+def test_a_drift_out_of_focus_is_a_divergence_with_its_reason():
+    """From the paper-compare start the intensity-only law drifts away from focus, ever faster:
+    stopped once z has moved one way by > 100 µm over 100 iterations while G fell by > 20 %,
+    not at the iteration limit (it ran to 400 and ended 2.67 mm off before)."""
+    runner = ServoRunner(scenario_config("paper-compare", method="intensity"))
+    list(runner.run())
+    assert not runner.converged and runner.iteration < 400, runner.stop_reason
+    assert runner.stop_reason.startswith("diverged: the die is drifting out of focus: over 100 iterations z moved")
+    assert " up and G fell by " in runner.stop_reason
+    window = runner.records[-100:]
+    G = np.array([r.G_per_pixel for r in window])
+    assert window[-1].pose[2] - window[0].pose[2] > 100e-6 and G[-10:].mean() < 0.8 * G[:10].mean()
+
+
 # ----------------------------------------------------------------------------------------
 # stepping and live changes
 # ----------------------------------------------------------------------------------------
