@@ -113,6 +113,9 @@ class StopRule:
             raise ValueError("refine_iterations must be >= 0 and refine_gain in (0, 1]")
         if not (math.isfinite(self.dither_px) and 0 < self.dither_px <= 0.2):
             raise ValueError("dither_px must be in (0, 0.2] px of blur")
+        if not (self.drift_window >= 10 and 0 < self.drift_G_drop < 1
+                and math.isfinite(self.drift_min_um) and self.drift_min_um >= 0):
+            raise ValueError("drift_window must be >= 10, drift_G_drop in (0, 1) and drift_min_um >= 0")
 
     @property
     def focus_dither_px(self) -> float:

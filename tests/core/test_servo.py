@@ -362,7 +362,9 @@ def test_trial_config_validation(kwargs):
 
 
 @pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5),
-                                    dict(dither_px=0.0), dict(dither_px=0.3), dict(dither_px=math.nan)])
+                                    dict(dither_px=0.0), dict(dither_px=0.3), dict(dither_px=math.nan),
+                                    dict(drift_window=5), dict(drift_G_drop=0.0), dict(drift_G_drop=1.0),
+                                    dict(drift_min_um=-1.0), dict(drift_min_um=math.nan)])
 def test_stop_rule_validation(kwargs):
     from core.servo import StopRule
 
