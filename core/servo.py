@@ -666,6 +666,10 @@ class ServoRunner:
         if isinstance(self.law, HybridLaw) and self._z_peak is not None and len(recent) > 1:
             noise = np.maximum(noise, recent.std(axis=0, ddof=1) / math.sqrt(len(recent)))
         within = np.abs(recent.mean(axis=0)) <= np.maximum(np.array(rule.tolerance), rule.noise_sigmas * noise)
+        # An axis the law holds (its estimate's noise exceeds the observability gate) cannot be
+        # resolved further; the stop reason names it. Its biased mean once kept a 0.6 m trial
+        # hovering at 1.0-1.4x the threshold until the dither's scatter happened to widen it.
+        within |= ~np.asarray(out.driven)
         if isinstance(self.law, HybridLaw) and not self._handed_over:
             # z is done only once the focus-peak fit is full and the stage sits on its peak.
             q_z = self.focus_height(self.stage.pose())

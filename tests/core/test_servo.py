@@ -217,12 +217,16 @@ def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
     _assert_within_paper_ivb(_converged_run(cfg).summary()["final_error"])
 
 
-def test_a_convergence_with_held_axes_says_which():
-    """At a 0.6 m perspective centre the image does not resolve the tilt: the trial may stop
-    within noise on every axis, but its reason names the axes it could not drive."""
-    cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=3e3, projection_distance_m=0.6), max_iterations=150)
+@pytest.mark.parametrize("m_px_per_m", [3e3, 10e3])
+def test_a_convergence_with_held_axes_says_which(m_px_per_m):
+    """At a 0.6 m perspective centre the image does not resolve the tilt: the held axes count
+    as done, and the reason names them. (At 10 px/mm the biased mean of the held rx estimate
+    kept the trial hovering until iteration 177, seed 0, and seed 1 to the iteration limit.)"""
+    cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=m_px_per_m, projection_distance_m=0.6),
+                  max_iterations=150)
     runner = _converged_run(cfg)
     assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
+    assert runner.iteration < 100
 
 
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
