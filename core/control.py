@@ -248,19 +248,24 @@ class HybridLaw:
 
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, z_offset_m: float,
                 z_step_limit_m: float, iteration: int, noise_var: float,
-                z_known_m: float | None = None, misfit_var: float = 0.0) -> ControlOutput:
+                z_known_m: float | None = None, misfit_var: float = 0.0,
+                z_response_Lte: Array | None = None) -> ControlOutput:
         """``z_offset_m``: the target of eq. 28, e_G / L_G or the focus-peak step.
 
         ``z_known_m``: the stage z minus the focus estimate, where that is sure (the focus-peak
-        fit). Eq. 27 drives 5 axes from intensity, but the image still scales with the z
-        offset (L_I's vz column); with the offset known, its share of L^T e is taken out
-        before the 5-axis solve (g5 - H[5, z] r_z, r_z = -z_known in the twist's z), so the
-        focus dither does not show up as a wobble of x, y and the tilts.
+        fit). Eq. 27 drives 5 axes from intensity, but the image still changes with the z
+        offset; with the offset known, its share of L^T e is taken out before the 5-axis solve,
+        so the focus dither does not show up as a wobble of x, y and the tilts. That share is
+        z_known times L^T of the image's measured change per metre of stage z where given
+        (``z_response_Lte``, :attr:`core.features.PhotometricFeature.z_response_Lte`), else
+        L_I's vz column's prediction (g5 - H[5, z] r_z, r_z = -z_known in the twist's z).
         """
         gn, ax = self.gains, self._axes
         H, g = kin.normal_equations(LtL, Lte)
         H5, g5 = H[np.ix_(ax, ax)], g[ax]
-        if z_known_m is not None:
+        if z_known_m is not None and z_response_Lte is not None:
+            g5 = g5 - kin.normal_equations(LtL, z_response_Lte)[1][ax] * z_known_m
+        elif z_known_m is not None:
             g5 = g5 + H[ax, 2] * z_known_m
         remaining, std = np.zeros(6), np.zeros(6)
         remaining[ax], std[ax], H_inv = _gauss_newton_estimate(H5, g5, noise_var)

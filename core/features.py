@@ -265,7 +265,32 @@ class PhotometricFeature:
         """Counts rebuilds of the reference: errors at different scales are not comparable."""
         self.defocus_plane: DefocusPlane | None = None
         self._laplacian_source: NDArray[np.float32] | None = None
+        self._z_response: NDArray[np.float32] | None = None
+        self._z_response_Lte: tuple[int, NDArray[np.float64]] | None = None
         self.set_blur(0.0)
+
+    def set_z_response(self, response: NDArray | None) -> None:
+        """The image's measured change per metre of stage z at the reference (full frame, grey
+        per m), or None. See :attr:`z_response_Lte`."""
+        self._z_response = None if response is None else np.asarray(response, np.float32)
+        self._z_response_Lte = None
+
+    @property
+    def z_response_Lte(self) -> NDArray[np.float64] | None:
+        """L^T of the measured z response, in the desired mode against I* itself (else None).
+
+        The hybrid law takes the known z offset's share out of L^T e before its 5-axis solve
+        (:meth:`core.control.HybridLaw.compute`). L_I's vz column predicts that share only
+        roughly: on the die's pixel-scale texture the rendered image moved 1.0-2.5x as much per
+        axis, so the rest of the focus dither leaked into x, y and the tilts, alternating with it
+        (±0.02° in rx at home, ±0.07° in ry 3 mm off, measured), which is what the refinement
+        phase had to average out."""
+        if self._z_response is None or self.mode != "desired" or self.blur_px != 0.0:
+            return None
+        if self._z_response_Lte is None or self._z_response_Lte[0] != self.reference_version:
+            r = np.ascontiguousarray(crop(self._z_response, self.border)).ravel()
+            self._z_response_Lte = (self.reference_version, self._moments.Lte(r))
+        return self._z_response_Lte[1]
 
     def set_defocus_plane(self, plane: DefocusPlane | None, laplacian_source: NDArray | None = None) -> None:
         """Model the reference's own defocus in L_I (:func:`defocus_interaction`), or not (None).

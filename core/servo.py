@@ -262,6 +262,12 @@ L_I then models the change of each pixel's blur (:func:`core.features.defocus_in
 HANDOVER_SIGMA_PX = (1.0, 4.0)
 """(hand over below, take back above): G's blur estimate between which a tilted target's z
 passes from G to intensity and back."""
+Z_RESPONSE_STEP_DITHERS = 4.0
+MIN_Z_RESPONSE_STEP_M = 12.8e-6
+"""The z response (:meth:`ServoRunner._measured_z_response`) is measured this many focus
+dithers above and below the target, and at least this far (12.8 µm at the defaults): 8 frames
+a side gave the same L^T response as 16 within 5 % there, and within 5-60 % at the dither
+itself. The central difference cancels the blur however far it steps."""
 ALIGNED_SHIFT_M = 1e-6
 ALIGNED_ROTATION_RAD = 0.01 * DEG
 """Focus-peak samples are kept while x, y are within ALIGNED_SHIFT_M and rz (and at least rx,
@@ -368,9 +374,27 @@ class ServoRunner:
             self.photometric.set_defocus_plane(plane, self._desired_mean_frame())
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
+        if self.config.method == "hybrid" and self.target_blur_px <= TILTED_TARGET_BLUR_PX:
+            step = max(Z_RESPONSE_STEP_DITHERS * self.focus_peak.dither_m, MIN_Z_RESPONSE_STEP_M)
+            self.photometric.set_z_response(self._measured_z_response(step))
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
+
+    def _measured_z_response(self, step_m: float) -> NDArray[np.float32] | None:
+        """The image's change per metre of stage z at the desired pose (grey per m, full frame):
+        the difference of ``desired_frames`` frames grabbed ``step_m`` above and below it, or
+        None where the stage cannot go. The central difference cancels the defocus blur, even
+        in z about the focus, and leaves the image scale and whatever else z moves."""
+        q = np.asarray(self.desired_pose, float)
+        frames = []
+        for sign in (1.0, -1.0):
+            pose = q + sign * step_m * np.eye(6)[2]
+            if not self.stage.geometry.reachable(pose, self.stage.limits)[0]:
+                return None
+            frames.append(np.mean(np.asarray(self.microscope.render_frames(pose, self.config.desired_frames),
+                                             np.float32), axis=0, dtype=np.float32))
+        return (frames[0] - frames[1]) / np.float32(2.0 * step_m)
 
     def _desired_mean_frame(self) -> NDArray[np.float32]:
         """The mean of ``desired_frames`` frames grabbed at the desired pose."""
@@ -534,7 +558,8 @@ class ServoRunner:
                     # is; the dither keeps sampling both sides until the fit can place the peak.
                     z_offset -= dither
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
-            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var)
+            out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
+                                   self.photometric.z_response_Lte)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var, misfit_var)
         if focus_z and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),

@@ -325,6 +325,25 @@ def test_hybrid_law_takes_a_known_z_offset_out_of_its_five_axes():
     assert np.max(np.abs(blind.remaining[ax] - r[ax]) / np.abs(r[ax])) > 1e-3
 
 
+def test_hybrid_law_takes_out_a_measured_z_response_instead_of_the_model_s():
+    """An error e = e_5 + z_known * response, where the image's measured z response is not
+    L_I's vz column: told the response's L^T, the 5-axis estimate is e_5's own; with the
+    model's column instead the difference leaks into x, y and the tilts."""
+    kin, LtL, _ = _law_inputs(4)
+    H, _ = kin.normal_equations(LtL, np.zeros(6))
+    r5 = np.array([2e-6, -1e-6, 0.0, 1e-5, -2e-5, 5e-6])
+    Lte_r5 = -np.linalg.solve(kin.T_f.T, H @ r5)  # kin.normal_equations gives g = H r5
+    response_Lte = np.random.default_rng(4).standard_normal(6) * np.abs(Lte_r5).max() * 1e5
+    z_known = 3.2e-6
+    law = HybridLaw(Gains(gate_translation_m=math.inf, gate_rotation_rad=math.inf), MAX_RATE)
+    ax = list(INTENSITY_AXES)
+    Lte = Lte_r5 + z_known * response_Lte
+    told = law.compute(kin, LtL, Lte, 0.0, 1e-3, 0, 1.0, z_known_m=z_known, z_response_Lte=response_Lte)
+    np.testing.assert_allclose(told.remaining[ax], r5[ax], rtol=1e-6, atol=1e-15)
+    model = law.compute(kin, LtL, Lte, 0.0, 1e-3, 0, 1.0, z_known_m=z_known)
+    assert np.max(np.abs(model.remaining[ax] - r5[ax]) / np.abs(r5[ax])) > 1e-2
+
+
 def test_laws_report_the_axes_they_drove():
     """``driven`` is the observability gate's verdict (eq. 5 runs on those axes only); the
     hybrid's z is G's and always driven."""

@@ -528,6 +528,26 @@ def test_defocus_plane_adds_its_term_to_the_normal_equations(pair, mode):
     np.testing.assert_array_equal(f.normal_equations(current, e)[0], plain.normal_equations(current, e)[0])
 
 
+def test_z_response_Lte_is_L_transpose_of_the_cropped_response_against_I_star_only(pair):
+    """In the desired mode with the reference at I* itself: L_I^T of the response's feature
+    pixels; None with a blurred reference, in the other modes or without a response."""
+    desired, current = pair
+    response = (current.astype(np.float32) - desired) * np.float32(1e5)
+    f = PhotometricFeature(desired, K_MICRO)
+    assert f.z_response_Lte is None
+    f.set_z_response(response)
+    L = luminance_interaction(*image_gradient(desired), K_MICRO, 10).astype(np.float64)
+    expected = L.T @ crop(response, 10).ravel().astype(np.float64)
+    np.testing.assert_allclose(f.z_response_Lte, expected, rtol=1e-4, atol=1e-6 * np.abs(expected).max())
+    f.set_blur(3.0)
+    assert f.z_response_Lte is None
+    f.set_blur(0.0)
+    np.testing.assert_allclose(f.z_response_Lte, expected, rtol=1e-4, atol=1e-6 * np.abs(expected).max())
+    current_mode = PhotometricFeature(desired, K_MICRO, mode="current")
+    current_mode.set_z_response(response)
+    assert current_mode.z_response_Lte is None
+
+
 @pytest.mark.parametrize("k", [K_MICRO, Intrinsics(px=260.0, py=240.0, u0=150.0, v0=130.0, depth_m=0.5)],
                          ids=["microscope", "wide-angle"])
 @pytest.mark.parametrize("border", [10, 23])

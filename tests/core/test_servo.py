@@ -334,6 +334,34 @@ def test_a_tilted_target_is_reached_through_its_blur(scenario, desired_deg):
     assert max(abs(err["rx_deg"]), abs(err["ry_deg"])) < 0.003 and abs(err["rz_deg"]) < 0.003, err
 
 
+def test_a_target_3_mm_off_the_pivot_is_not_shaken_by_the_focus_dither():
+    """From the paper-compare start to (-3, 1) mm (seed 1) the ry estimate alternated ±0.17°
+    with the focus dither (true ry ±0.07°) and the trial ran to the iteration limit, 4.6 µm
+    off: L_I's vz column took out only part of the dither's image change. With the measured z
+    response it converges (measured: 69 iterations)."""
+    desired = (-3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0)
+    runner = ServoRunner(scenario_config("paper-compare", desired=desired, seed=1))
+    assert runner.photometric.z_response_Lte is not None
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    assert runner.iteration < 150
+    err = runner.summary()["final_error"]
+    assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036, err
+
+
+def test_no_z_response_where_the_stage_cannot_step_about_the_target(small_runner):
+    """At z = 3 mm, the stage's upper limit, there is no room above the target to measure the
+    response: the law falls back on L_I's vz column."""
+    r = small_runner
+    assert r._measured_z_response(12.8e-6) is not None
+    taught = r.desired_pose
+    try:
+        r.desired_pose = np.array([0.0, 0.0, 3e-3, 0.0, 0.0, 0.0])
+        assert r._measured_z_response(12.8e-6) is None
+    finally:
+        r.desired_pose = taught
+
+
 # ----------------------------------------------------------------------------------------
 # configuration
 # ----------------------------------------------------------------------------------------
