@@ -164,7 +164,11 @@ class Kinematics:
 
     def normal_equations(self, LtL: Array, Lte: Array) -> tuple[Array, Array]:
         """H = J^T J and J^T e for J = -L_I T_f (eqs. 4, 27) from the feature's L^T L and L^T e."""
-        return self.T_f.T @ LtL @ self.T_f, -(self.T_f.T @ Lte)
+        return self.T_f.T @ LtL @ self.T_f, self.gradient(Lte)
+
+    def gradient(self, Lte: Array) -> Array:
+        """J^T e for J = -L_I T_f from the feature's L^T e."""
+        return -(self.T_f.T @ Lte)
 
     def stage_rates(self, nu: Array) -> Array:
         """Stage pose rates (m/s, rad/s) realising the view-centred twist ``nu``."""
@@ -264,7 +268,7 @@ class HybridLaw:
         H, g = kin.normal_equations(LtL, Lte)
         H5, g5 = H[np.ix_(ax, ax)], g[ax]
         if z_known_m is not None and z_response_Lte is not None:
-            g5 = g5 - kin.normal_equations(LtL, z_response_Lte)[1][ax] * z_known_m
+            g5 = g5 - kin.gradient(z_response_Lte)[ax] * z_known_m
         elif z_known_m is not None:
             g5 = g5 + H[ax, 2] * z_known_m
         remaining, std = np.zeros(6), np.zeros(6)

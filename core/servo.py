@@ -360,7 +360,7 @@ class ServoRunner:
         self.stage.move_to(pose)
         self.desired_pose = self.stage.pose()
         self.microscope.focus_at(self.desired_pose)
-        self.desired_image = self._desired_mean_frame()
+        self.desired_image = self._mean_frame(self.desired_pose)
         self._build_features()
         if move_back:
             self.stage.move_to(here)
@@ -371,7 +371,7 @@ class ServoRunner:
             n = self.T_cD_desired[:3, 2]
             plane = DefocusPlane(tuple(n), float(n @ self.T_cD_desired[:3, 3]), self.microscope.focus_depth_m,
                                  self.microscope.config.optics.defocus_px_per_m)
-            self.photometric.set_defocus_plane(plane, self._desired_mean_frame())
+            self.photometric.set_defocus_plane(plane, self._mean_frame(self.desired_pose))
         self.focus_peak = FocusPeak(self.gradient.model, self.gradient.m, dither_px=self.config.stop.focus_dither_px,
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
         if self.config.method == "hybrid" and self.target_blur_px <= TILTED_TARGET_BLUR_PX:
@@ -392,13 +392,12 @@ class ServoRunner:
             pose = q + sign * step_m * np.eye(6)[2]
             if not self.stage.geometry.reachable(pose, self.stage.limits)[0]:
                 return None
-            frames.append(np.mean(np.asarray(self.microscope.render_frames(pose, self.config.desired_frames),
-                                             np.float32), axis=0, dtype=np.float32))
+            frames.append(self._mean_frame(pose))
         return (frames[0] - frames[1]) / np.float32(2.0 * step_m)
 
-    def _desired_mean_frame(self) -> NDArray[np.float32]:
-        """The mean of ``desired_frames`` frames grabbed at the desired pose."""
-        frames = self.microscope.render_frames(self.desired_pose, self.config.desired_frames)
+    def _mean_frame(self, pose: Array) -> NDArray[np.float32]:
+        """The mean of ``desired_frames`` frames grabbed at stage pose ``pose``."""
+        frames = self.microscope.render_frames(pose, self.config.desired_frames)
         return np.mean(np.asarray(frames, np.float32), axis=0, dtype=np.float32)
 
     def _build_features(self) -> None:
