@@ -373,6 +373,15 @@ class PhotometricFeature:
             return 1.0, True
         return cv2.mean(roi, lit)[0] / max(cv2.mean(crop(self.desired, self.border), lit)[0], 1e-6), True
 
+    @property
+    def desired_mean(self) -> float:
+        """Mean grey level of I* over the feature pixels."""
+        return self._desired_mean
+
+    def light_gain(self, image: NDArray) -> float:
+        """The light gain the error divides the current ``image`` by (1 without light compensation)."""
+        return self._gain(crop(np.asarray(image, np.float32), self.border))[0]
+
     def compensated(self, image: NDArray) -> NDArray[np.float32]:
         """The current image as float, smoothed as the reference is, light-compensated when enabled."""
         img = np.asarray(image, np.float32)

@@ -33,6 +33,8 @@ POSE_UNITS = np.array([UM, UM, UM, DEG, DEG, DEG])
 """Multiply an (µm, µm, µm, deg, deg, deg) vector by this to get SI (m, rad)."""
 UNREFINED_DITHER_PX = 0.016
 """Focus-peak dither (px of blur) without a refinement phase: 0.4 µm at m = 40 px/mm."""
+QUANTISATION_VARIANCE_GREY2 = 1.0 / 12.0
+"""Variance of 8-bit rounding (grey^2): the least a frame's noise can be, whatever the camera says."""
 MIN_PROJECTION_DISTANCE_M, MAX_PROJECTION_DISTANCE_M = 0.02, 10.0
 """Accepted perspective-centre distances: clear of the stage's 3 mm z travel, and up to a
 practically orthographic 10 m."""
@@ -93,6 +95,13 @@ class StopRule:
     way by more than ``drift_min_um`` and G (eq. 17) fell by more than ``drift_G_drop`` (the
     means of the window's first and last tenths). The intensity-only law from the paper-compare
     start drifts away from focus that way, ever faster (0.7 to 2.8 µm per iteration)."""
+    residual_ratio: float = 1.25
+    """Convergence also needs e_I^2 per pixel within this factor of what the sensor noise explains
+    at a perfect match (:meth:`ServoRunner._residual_ratio`): 0.83-1.00 in 25 converged trials
+    measured (noise 0-5, light steps, tilted and off-home targets, other microscopes), lower
+    where clipped pixels are left out. Above it the law has settled on a biased point and the
+    trial stops as stalled: with light compensation off, a light step to 0.95 left 13.9x with
+    rx 0.33 deg off, and one to 0.99 left 1.49x with rx 0.058 deg off."""
     refine_iterations: int = 24
     """Once the tests above first pass, keep servoing this many iterations at ``refine_gain``
     before declaring convergence (0 = stop at once)."""
@@ -113,6 +122,8 @@ class StopRule:
             raise ValueError("refine_iterations must be >= 0 and refine_gain in (0, 1]")
         if not (math.isfinite(self.dither_px) and 0 < self.dither_px <= 0.2):
             raise ValueError("dither_px must be in (0, 0.2] px of blur")
+        if not (math.isfinite(self.residual_ratio) and self.residual_ratio > 1):
+            raise ValueError("residual_ratio must be a finite number > 1")
         if not (self.drift_window >= 10 and 0 < self.drift_G_drop < 1
                 and math.isfinite(self.drift_min_um) and self.drift_min_um >= 0):
             raise ValueError("drift_window must be >= 10, drift_G_drop in (0, 1) and drift_min_um >= 0")
@@ -313,6 +324,8 @@ class ServoRunner:
         self._eI_reference = -1
         self._remaining: list[Array] = []
         self._remaining_std: list[Array] = []
+        self._unsettled: list[tuple[str, float]] = []
+        """Axes that failed the last stop test, with their window-mean remaining estimate (m, rad)."""
         self._best_eI = math.inf
         self._diverging_streak = 0
         self._prev_pred_dG = 0.0
@@ -596,8 +609,24 @@ class ServoRunner:
             return rec
         self._prev_pred_dG = meas.L_G * (self.focus_height(self.stage.pose()) - focus_h)
         if self.iteration >= cfg.max_iterations:
-            self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence")
+            self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence: {self._unfinished()}")
         return rec
+
+    def _unfinished(self) -> str:
+        """What an unconverged trial still lacked, from observables only: the axes the stop test
+        did not pass, with the law's own window-mean estimate of their remaining error, and G
+        against G* (eq. 17-18)."""
+        parts = []
+        if self.refining_since is not None:
+            parts.append(f"refining since iteration {self.refining_since}")
+        if self._unsettled:
+            est = ", ".join(f"{name} {value / POSE_UNITS[AXES.index(name)]:.3g}{' µm' if AXES.index(name) < 3 else '°'}"
+                            for name, value in self._unsettled)
+            parts.append(f"not settled on {', '.join(n for n, _ in self._unsettled)} (estimated remaining {est})")
+        if self.records and self.gradient.G_desired > 0:
+            ratio = self.records[-1].G_per_pixel / self.gradient.G_desired
+            parts.append(f"G at {100 * ratio:.0f} % of G*" + (": the die is still out of focus" if ratio < 0.5 else ""))
+        return "; ".join(parts) or "the stop test's window was not yet full"
 
     def _command_base(self, q: Array) -> Array:
         """Where the next setpoint starts: the last unrounded setpoint while the stage sits on its
@@ -700,10 +729,17 @@ class ServoRunner:
             within[2] = (self._z_peak is not None and self.focus_peak.full
                          and self._z_std * self.gradient.m <= rule.peak_converged_std_px
                          and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)
+        self._unsettled = [(AXES[i], float(recent.mean(axis=0)[i])) for i in np.flatnonzero(~within)]
         if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
             if self.refining_since is None and rule.refine_iterations > 0:
                 self._begin_refinement()
             elif self.refining_since is None or k - self.refining_since >= rule.refine_iterations:
+                ratio = self._residual_ratio(eI)
+                if ratio > rule.residual_ratio:
+                    self._stop(f"stalled: the steps settled, but the intensity error is {ratio:.1f}x what the "
+                               "sensor noise explains: the image does not match I* (a light change with light "
+                               "compensation off, an occlusion, another sample?)")
+                    return True
                 refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
                 held = [AXES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
                 unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
@@ -722,6 +758,14 @@ class ServoRunner:
             self._stop(f"diverged: {drift}")
             return True
         return False
+
+    def _residual_ratio(self, eI: float) -> float:
+        """e_I^2 per pixel (eq. 6) over what the sensor noise alone leaves at a perfect match: the
+        current frame's noise variance over the light gain squared plus I*'s over its frames."""
+        image, f = self.last_image, self.photometric
+        expected = (self._noise_variance(cv2.mean(image)[0]) / f.light_gain(image) ** 2
+                    + self._noise_variance(f.desired_mean) / self.config.desired_frames)
+        return eI / max(expected, QUANTISATION_VARIANCE_GREY2)
 
     def _defocus_drift(self) -> str:
         """Why the die is drifting out of focus (:attr:`StopRule.drift_window`), or ""."""

@@ -495,6 +495,14 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+def failure_kind(stop_reason: str) -> str:
+    """A failed trial's stop reason without its per-trial figures, for counting failures by kind:
+    "diverged: the die is leaving the field of view", "max iterations (400) reached without
+    convergence" (whose details after the colon name the trial's own axes and G)."""
+    parts = stop_reason.split(":")
+    return parts[0] if stop_reason.startswith("max iterations") else ":".join(parts[:2])
+
+
 def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG) -> dict:
     """Per box and method: success rate (95% Wilson interval), iterations, final-error distribution."""
     out: dict = {"success_definition": f"converged and |error| <= {tol_um:g} µm and <= {tol_deg:g}° on every axis",
@@ -521,8 +529,7 @@ def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = 
             reasons: dict[str, int] = {}
             for r in rs:
                 if not is_success(r, tol_um, tol_deg):
-                    why = (":".join(r["stop_reason"].split(":")[:2]) if not r["converged"]
-                           else "converged outside the tolerance")
+                    why = failure_kind(r["stop_reason"]) if not r["converged"] else "converged outside the tolerance"
                     reasons[why] = reasons.get(why, 0) + 1
             g["failures"] = dict(sorted(reasons.items(), key=lambda kv: -kv[1]))
             out["groups"].append(g)

@@ -152,6 +152,20 @@ def test_runner_is_steppable():
     assert runner.error_image().shape == (240, 320)
 
 
+@pytest.mark.parametrize("z_um, out_of_focus", [(5.0, False), (2000.0, True)])
+def test_iteration_limit_says_what_was_missing(z_um, out_of_focus):
+    offset = (20e-6, -10e-6, z_um * 1e-6, 0.0, 0.0, 0.01)
+    runner = ServoRunner(TrialConfig(start_offset=offset, max_iterations=12, method="intensity", **SMALL))
+    list(runner.run())
+    reason = runner.stop_reason
+    assert reason.startswith("max iterations (12) reached without convergence: not settled on ")
+    named = reason.split("not settled on ")[1].split(" (")[0].split(", ")
+    assert named == [name for name, _ in runner._unsettled] and "rz" in named
+    ratio = runner.records[-1].G_per_pixel / runner.gradient.G_desired
+    assert f"G at {100 * ratio:.0f} % of G*" in reason
+    assert (ratio < 0.5) == out_of_focus == ("still out of focus" in reason)
+
+
 def test_set_light_is_seen_in_the_records(small_runner):
     r0 = small_runner.step()
     mean0 = float(small_runner.last_image.mean())
@@ -396,7 +410,8 @@ def test_trial_config_validation(kwargs):
 @pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5),
                                     dict(dither_px=0.0), dict(dither_px=0.3), dict(dither_px=math.nan),
                                     dict(drift_window=5), dict(drift_G_drop=0.0), dict(drift_G_drop=1.0),
-                                    dict(drift_min_um=-1.0), dict(drift_min_um=math.nan)])
+                                    dict(drift_min_um=-1.0), dict(drift_min_um=math.nan),
+                                    dict(residual_ratio=1.0), dict(residual_ratio=math.inf)])
 def test_stop_rule_validation(kwargs):
     from core.servo import StopRule
 
@@ -612,3 +627,17 @@ def test_sub_resolution_steps_accumulate_in_the_setpoint(small_runner):
     assert r.stage.pose()[5] - q0[5] == pytest.approx(res[5], abs=1e-12)  # 1.2 µrad → one step
     r.stage.move_to(q0 + np.array([5 * res[0], 0, 0, 0, 0, 0]))  # moved by something else
     assert np.array_equal(r._command_base(r.stage.pose()), r.stage.pose())
+
+
+@pytest.mark.parametrize("compensated", [True, False])
+def test_a_biased_fixed_point_is_not_called_converged(compensated):
+    """A light step with the raw error of eq. 6 moves the law's fixed point off the target: the
+    residual then stays above the sensor noise, and the trial must say so, not converge."""
+    runner = ServoRunner(scenario_config("paper-light", light_steps=((8, 0.95),), light_compensation=compensated))
+    list(runner.run())
+    ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
+    if compensated:
+        assert runner.converged and ratio < 1.1
+    else:
+        assert not runner.converged and runner.stop_reason.startswith("stalled: the steps settled")
+        assert f"{ratio:.1f}x what the sensor noise explains" in runner.stop_reason and ratio > 1.25

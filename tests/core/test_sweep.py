@@ -278,3 +278,12 @@ def test_add_parser_wires_sweep():
     for bad in (["sweep", "--n", "0"], ["sweep", "--methods", "hybrid,hybrid"], ["sweep", "--workers", "-1"]):
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
+
+
+def test_failures_are_counted_by_kind_not_by_their_figures():
+    a = "max iterations (400) reached without convergence: not settled on z (estimated remaining z 3 µm); G at 9 % of G*"
+    b = "max iterations (400) reached without convergence: G at 99 % of G*"
+    drift = "diverged: the die is drifting out of focus: over 100 iterations z moved 204 µm up and G fell by 20 %"
+    assert S.failure_kind(a) == S.failure_kind(b) == "max iterations (400) reached without convergence"
+    assert S.failure_kind(drift) == "diverged: the die is drifting out of focus"
+    assert S.failure_kind("stage refused the move: unreachable pose: z = 3000.5 µm") == "stage refused the move: unreachable pose"
