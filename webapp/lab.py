@@ -124,6 +124,13 @@ class ClearLightSteps:
 
 
 @dataclass(frozen=True)
+class SetLightCompensation:
+    """Light compensation on (beyond the paper) or the paper's raw e_I and e_G (eqs. 6, 18); re-arms the trial."""
+
+    enabled: bool
+
+
+@dataclass(frozen=True)
 class SetNoise:
     scale: float
 
@@ -136,7 +143,7 @@ class SetSpeed:
 
 Command = Union[Start, Pause, StepOnce, Reset, SetMethod, SetGains, SetDesiredAxis, SetDesiredPose,
                 ChoosePreset, RandomStart, SetLight, LightStepNow, ScheduleLightStep, ClearLightSteps,
-                SetNoise, SetSpeed]
+                SetLightCompensation, SetNoise, SetSpeed]
 
 
 class _Stop:
@@ -577,6 +584,11 @@ class LabState:
                              "the step applies from the next Reset")
         elif isinstance(cmd, ClearLightSteps):
             self._schedule = ()
+        elif isinstance(cmd, SetLightCompensation):
+            if not isinstance(cmd.enabled, bool):
+                raise ValueError(f"light compensation must be on or off (True or False), not {cmd.enabled!r}")
+            if cmd.enabled != self._config.light_compensation:
+                self._reset(replace(self._config, light_compensation=cmd.enabled))
         elif isinstance(cmd, SetNoise):
             lo, hi = NOISE_RANGE
             if not (_finite(cmd.scale) and lo <= cmd.scale <= hi):

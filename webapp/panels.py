@@ -26,7 +26,8 @@ from core.scenarios import SCENARIOS
 from core.servo import POSE_UNITS
 from webapp.lab import (LIGHT_RANGE, METHODS, NOISE_RANGE, SPEED_RANGE, ChoosePreset, ClearLightSteps, Command,
                         LabSnapshot, LabState, LightStepNow, Pause, RandomStart, Reset, ScheduleLightStep,
-                        SetDesiredAxis, SetGains, SetLight, SetMethod, SetNoise, SetSpeed, Start, StepOnce,
+                        SetDesiredAxis, SetGains, SetLight, SetLightCompensation, SetMethod, SetNoise, SetSpeed,
+                        Start, StepOnce,
                         axis_label, records_csv)
 
 Level = Literal["info", "warning", "error"]
@@ -135,7 +136,8 @@ def images_png(snap: LabSnapshot, scale: float) -> bytes:
     legend = error_legend(w, scale)
     pad = np.full_like(legend, 255)
     cols = [np.vstack([live, pad]), np.vstack([grey_rgb(snap.desired_image), pad]), np.vstack([err, legend])]
-    titles = (f"I (iteration {snap.iteration})", "I* (desired)", "I - I* (light-compensated)")
+    titles = (f"I (iteration {snap.iteration})", "I* (desired)",
+              "I - I* (light-compensated)" if snap.config.light_compensation else "I - I* (raw)")
     framed = []
     for img, title in zip(cols, titles):
         band = np.full((28, w, 3), 255, np.uint8)
@@ -273,6 +275,11 @@ class LabPanels:
                 ScheduleLightStep(int(self.step_iteration.value), float(self.step_level.value))))
             self.clear_steps = gui.add_button("Clear steps", icon=viser.Icon.X)
             self._on_click(self.clear_steps, lambda _e: self.lab.post(ClearLightSteps()))
+            self.compensation = gui.add_checkbox(
+                "Light compensation", cfg.light_compensation,
+                hint="On: I and G rescaled by the mean grey ratio (beyond the paper). Off: the paper's raw "
+                     "e_I = I - I* and e_G = G - G* (eqs. 6, 18), which a light step biases. Re-arms the trial")
+            self._on_update(self.compensation, self._compensation_changed)
 
         with gui.add_folder("Records"):
             self.download_csv = gui.add_button("Download CSV", icon=viser.Icon.FILE_SPREADSHEET)
@@ -290,7 +297,7 @@ class LabPanels:
                                           format="jpeg", jpeg_quality=q)
         self._legend = error_legend(w, self.layout.error_scale_grey)
         self.error_view = gui.add_image(self._view(np.vstack([blank, self._legend])),
-                                        label=f"Error I − I* (±{self.layout.error_scale_grey:g} grey, light-compensated)",
+                                        label=f"Error I − I* (±{self.layout.error_scale_grey:g} grey; light-compensated unless that is off)",
                                         format="jpeg", jpeg_quality=q)
 
     def _build_plots(self, gui: viser.GuiApi, snap: LabSnapshot) -> None:
@@ -383,6 +390,11 @@ class LabPanels:
             self.lab.post(command(value))
 
         self._on_update(h, changed)
+
+    def _compensation_changed(self, event) -> None:
+        value = event.target.value
+        if not self._is_echo(event.target, value):
+            self.lab.post(SetLightCompensation(bool(value)))
 
     def _guard(self, fn: Callable[[Any], None], in_order: bool = True):
         """Run ``fn(event)``; any error becomes a notification, never a traceback in the browser."""
@@ -494,6 +506,9 @@ class LabPanels:
         if snap.config.method != self._shown.get("method"):
             self._shown["method"] = snap.config.method
             self.push(self.method, snap.config.method)
+        if snap.config.light_compensation != self._shown.get("compensation"):
+            self._shown["compensation"] = snap.config.light_compensation
+            self.push(self.compensation, snap.config.light_compensation)
 
     def _show_plots(self, snap: LabSnapshot) -> None:
         recs = snap.records[-self.layout.plot_window:]
@@ -542,8 +557,8 @@ class LabPanels:
         speed = "max" if snap.iterations_per_s is None else f"{snap.iterations_per_s:g}"
         lines = [f"<strong>Iteration {snap.iteration}</strong> · {state} · {snap.loop_rate_hz:.1f} it/s (cap {speed})",
                  stop,
-                 f"{escape(snap.config.scenario)} · {snap.config.method} · light {snap.light_level:.2f} · "
-                 f"noise {snap.noise:g}"]
+                 f"{escape(snap.config.scenario)} · {snap.config.method} · light {snap.light_level:.2f}"
+                 f"{'' if snap.config.light_compensation else ' (raw errors)'} · noise {snap.noise:g}"]
         if snap.records:
             r = snap.records[-1]
             e = r.error_um_deg

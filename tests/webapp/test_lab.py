@@ -15,7 +15,7 @@ from core.servo import IterationRecord
 from core.stage import HexapodGeometry, StageLimits
 from webapp.lab import (ChoosePreset, ClearLightSteps, LabSettings, LabState, LightStepNow, Pause, RandomStart,
                         Reset, ScheduleLightStep, SetDesiredAxis, SetDesiredPose, SetGains, SetLight, SetMethod,
-                        SetNoise, SetSpeed, Start, StepOnce, pose_in_reach, records_csv)
+                        SetLightCompensation, SetNoise, SetSpeed, Start, StepOnce, pose_in_reach, records_csv)
 
 FAST = LabSettings(scenario="paper-compare", iterations_per_s=None, compute_z_sweep=False)
 
@@ -158,7 +158,8 @@ def test_bad_values_are_refused_and_the_thread_survives(fresh):
     for cmd in (SetLight(math.nan), SetLight(5.0), SetNoise(-1.0), SetNoise(math.inf), SetSpeed(0.0),
                 SetSpeed(math.nan), SetGains(lam=-1.0), SetGains(mu=math.nan), SetMethod("magic"),
                 ChoosePreset("nope"), SetDesiredAxis(7, 0.0), SetDesiredPose((math.nan,) * 6),
-                ScheduleLightStep(-1, 1.0), ScheduleLightStep(3, math.inf), LightStepNow(0.0)):
+                ScheduleLightStep(-1, 1.0), ScheduleLightStep(3, math.inf), LightStepNow(0.0),
+                SetLightCompensation("off")):
         before = lab.snapshot()
         lab.post(cmd)
         s = lab.sync()
@@ -205,6 +206,9 @@ def test_preset_method_gains_noise(fresh):
     s = lab.sync()
     assert s.gains.lam == 7.5 and s.gains.lam_z == 20.0 and s.config.gains.lam == 7.5
     assert s.noise == 0.0 and s.config.noise == 0.0
+    lab.post(SetLightCompensation(False))
+    s = lab.sync()
+    assert not s.config.light_compensation and s.iteration == 0 and s.config.method == "intensity"
 
 
 def test_random_start_is_reachable_and_deterministic():

@@ -30,6 +30,7 @@ def panels(app, gui) -> LabPanels:
     for h, v in ((p.lam, 20.0), (p.lam_z, 20.0), (p.mu, 0.01), (p.light, 1.0), (p.noise, 1.0)):
         gui.set(h, v)
     gui.set(p.as_fast, True)
+    gui.set(p.compensation, True)
     app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
     app.lab.post(ClearLightSteps())
     gui.click(p.reset_button)
@@ -85,6 +86,24 @@ def test_status_shows_the_refinement_phase(app, gui, panels):
         s = gui.click(p.step_button)
     assert s.refining_since is not None and not s.done, s.stop_reason
     assert f"refining since iteration {s.refining_since}" in p.status.content
+
+
+def test_light_compensation_toggle_rearms_the_trial_with_the_raw_errors(app, gui, panels):
+    p = panels
+    gui.click(p.step_button)
+    assert "(raw errors)" not in p.status.content
+    s = gui.set(p.compensation, False)
+    assert not s.config.light_compensation and s.iteration == 0
+    assert "(raw errors)" in p.status.content
+    gui.set(p.light, 1.5)
+    s = gui.click(p.step_button)
+    assert s.iteration == 1 and not s.config.light_compensation  # stepping keeps the choice
+    raw = float(np.mean(s.error_image))  # I - I* at 1.5x the taught light: about half of I*'s mean
+    s = gui.set(p.compensation, True)
+    assert s.config.light_compensation and s.iteration == 0 and "(raw errors)" not in p.status.content
+    s = gui.click(p.step_button)
+    compensated = float(np.mean(s.error_image))
+    assert raw > 30.0 and abs(compensated) < 5.0, (raw, compensated)
 
 
 def test_sliders_reach_the_servo(app, gui, panels):
