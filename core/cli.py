@@ -102,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
+    w.add_argument("--records", metavar="DIR", default="hvslab-records",
+                   help="save every trial's records there as it runs, one CSV + JSON per trial "
+                        "(default: ./hvslab-records)")
+    w.add_argument("--no-records", action="store_true", help="keep the records in memory only")
 
     from core import dof_study, reproduce, sweep
 
@@ -163,12 +167,18 @@ def cmd_trial(args) -> int:
     from core.servo import ServoRunner
 
     runner = ServoRunner(trial_config(args))
-    for rec in runner.run():
-        if not args.json:
-            e = rec.error_um_deg
-            print(f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
-                  f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
-                  f"sigma {rec.sigma_px:6.2f}px")
+    try:
+        for rec in runner.run():
+            if not args.json:
+                e = rec.error_um_deg
+                print(f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
+                      f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
+                      f"sigma {rec.sigma_px:6.2f}px")
+    except KeyboardInterrupt:
+        if args.out is not None and runner.records:  # keep what has run
+            write_records(args.out, runner)
+            print(f"hvslab: interrupted; the {len(runner.records)} iterations run are in {args.out}", file=sys.stderr)
+        raise
     summary = runner.summary()
     if args.out is not None:
         write_records(args.out, runner)
@@ -224,11 +234,17 @@ def cmd_bench(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from webapp.app import serve
+    from webapp.app import AppSettings, serve
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"port {args.port} is outside 0-65535")
-    serve(host=args.host, port=args.port)
+    settings = AppSettings()
+    if not args.no_records:
+        folder = Path(args.records).expanduser().resolve()
+        if folder.exists() and not folder.is_dir():
+            raise UsageError(f"--records {args.records}: not a directory")
+        settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
+    serve(host=args.host, port=args.port, settings=settings)
     return 0
 
 

@@ -191,6 +191,8 @@ def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = App
         shown = "127.0.0.1" if host in _ALL_INTERFACES else host
         shown = f"[{shown}]" if ":" in shown else shown
         print(f"hvslab web lab ready: http://{shown}:{actual}  (Ctrl-C to stop)", flush=True)
+        if settings.lab.records_dir is not None:
+            print(f"hvslab: every trial's records are saved to {settings.lab.records_dir}/ as it runs", flush=True)
         while not stop.wait(0.5):
             pass
     except KeyboardInterrupt:

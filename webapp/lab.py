@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.control import Gains
+from core.records import TrialJournal
 from core.sample import Die
 from core.scenarios import SCENARIOS, scenario_config, z_sweep
 from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig
@@ -180,6 +181,9 @@ class LabSettings:
     random_start: RandomStartBox = field(default_factory=RandomStartBox)
     seed: int = 0
     notices_kept: int = 50
+    records_dir: str | None = None
+    """Where every trial's records are saved as they run (:class:`core.records.TrialJournal`, one
+    CSV and one JSON per trial); None keeps them in memory only (the CSV download still works)."""
 
 
 @dataclass(frozen=True)
@@ -354,6 +358,7 @@ class LabState:
         self._step_times: deque[float] = deque(maxlen=30)
         self._record_times: list[float] = []
         self._trail = _Trail()
+        self._journal: TrialJournal | None = None
         self._next_due = 0.0
         self._last_publish = -math.inf
         self._rng = np.random.default_rng(settings.seed)
@@ -430,6 +435,7 @@ class LabState:
         while True:
             commands = self._next_commands()
             if any(isinstance(c, _Stop) for c in commands):
+                self._end_journal("the lab was shut down")
                 return
             try:
                 self._cycle(commands)
@@ -504,10 +510,12 @@ class LabState:
         self._step_times.append(now)
         if rec is not None:
             self._record_times.append(now)
+            self._journal_append(rec)
         period = 0.0 if self._speed is None else 1.0 / self._speed
         self._next_due = max(self._next_due + period, now) if period else now
         if r.done:
             self._running = False
+            self._end_journal("converged" if r.converged else "stopped")
             kind = "info" if r.converged else "warning"
             self._notice("Trial converged" if r.converged else "Trial stopped",
                          f"iteration {r.iteration}: {r.stop_reason}", kind)
@@ -623,7 +631,9 @@ class LabState:
 
     def _reset(self, config: TrialConfig) -> None:
         """Re-arm: new trial with ``config`` (the current state is kept if it is refused)."""
+        summary = self._runner.summary() if self._runner.records else None
         self._runner.reset(config)  # raises UnreachablePose before changing anything
+        self._end_journal("re-armed before it ended", summary)
         self._config = config
         self._running = False
         self._trial_id += 1
@@ -632,6 +642,33 @@ class LabState:
         self._light_version += 1
         self._step_times.clear()
         self._record_times = []
+
+    # -- records on disk ------------------------------------------------------------------------
+    def _journal_append(self, rec: IterationRecord) -> None:
+        folder = self.settings.records_dir
+        if folder is None:
+            return
+        try:
+            if self._journal is None:
+                c = self._config
+                stem = f"trial-{time.strftime('%Y%m%dT%H%M%S')}-{self._trial_id:03d}-{c.scenario}-{c.method}"
+                self._journal = TrialJournal(folder, stem, c, trial_id=self._trial_id, light_steps=self._schedule)
+            self._journal.append(rec)
+        except OSError as exc:  # a full or read-only disk must not stop the servo
+            self._journal = None
+            self.settings = replace(self.settings, records_dir=None)
+            self._notice("Records not saved", f"{exc}; from now on this session keeps them in memory only "
+                         "(Download CSV still works)", "error")
+
+    def _end_journal(self, status: str, summary: dict | None = None) -> None:
+        """Close this trial's files, with the runner's summary unless one is given."""
+        j, self._journal = self._journal, None
+        if j is None:
+            return
+        try:
+            j.close(status, summary if summary is not None else self._runner.summary())
+        except OSError as exc:
+            self._notice("Records not finished", f"{j.meta_path}: {exc}", "error")
 
     def _acceptable(self, q: NDArray, role: str = "desired") -> tuple[bool, str]:
         why = self._runner.pose_problem(q, role)

@@ -164,6 +164,25 @@ def test_trial_json_and_csv(tmp_path):
     assert len(rows) == 4 and [int(float(r[0])) for r in rows[1:]] == [0, 1, 2]
 
 
+def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):
+    from core.servo import ServoRunner
+
+    step = ServoRunner.step
+
+    def step_then_interrupt(self):
+        if self.iteration == 4:
+            raise KeyboardInterrupt
+        return step(self)
+
+    monkeypatch.setattr(ServoRunner, "step", step_then_interrupt)
+    out_path = tmp_path / "records.csv"
+    rc, out, err = _run(["trial", "--json", "--max-iter", "50", "--out", str(out_path)])
+    assert rc == 130 and "interrupted; the 4 iterations run are in" in err and "Traceback" not in err
+    with open(out_path, newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == IterationRecord.FIELDS and [int(float(r[0])) for r in rows[1:]] == [0, 1, 2, 3]
+
+
 def test_sweep_z_json():
     rc, out, err = _run(["sweep-z", "--json"])
     assert rc == 0, err

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import threading
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -290,3 +293,38 @@ def test_pose_in_reach_always_returns_a_reachable_pose(fractions):
         assert np.allclose(pose, requested) and why == ""
     else:
         assert why
+
+
+def test_every_trial_is_saved_as_it_runs_and_ends_with_its_summary(tmp_path):
+    settings = replace(FAST, records_dir=str(tmp_path), max_iterations=6)
+    with LabState(settings) as lab:
+        for _ in range(3):
+            lab.post(StepOnce())
+        s = lab.sync()
+        (csv_path,) = tmp_path.glob("*.csv")  # written while the trial runs, not at its end
+        with open(csv_path, newline="") as f:
+            rows = list(csv.reader(f))
+        assert rows[0] == list(IterationRecord.FIELDS) and len(rows) == 1 + s.iteration == 4
+        assert [float(v) for v in rows[-1]] == pytest.approx(s.records[-1].row(), rel=1e-12)
+        assert json.loads(csv_path.with_suffix(".json").read_text())["status"] == "running"
+        lab.post(Reset())  # re-armed before it ended: the trial's files are closed with its summary
+        lab.post(Start())
+        s = lab.wait_for(lambda s: s.done)
+    first, second = sorted(tmp_path.glob("*.json"), key=lambda p: json.loads(p.read_text())["trial_id"])
+    meta = json.loads(first.read_text())
+    assert meta["status"] == "re-armed before it ended" and meta["summary"]["iterations"] == 3
+    assert meta["config"]["scenario"] == "paper-compare" and meta["iterations_saved"] == 3
+    meta = json.loads(second.read_text())
+    assert meta["status"] == "stopped" and meta["summary"]["stop_reason"] == s.stop_reason
+    assert meta["iterations_saved"] == s.iteration == 6
+
+
+def test_a_records_folder_that_cannot_be_written_is_reported_and_the_lab_goes_on(tmp_path):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("x")
+    with LabState(replace(FAST, records_dir=str(blocker))) as lab:
+        lab.post(StepOnce())
+        lab.post(StepOnce())
+        s = lab.sync()
+        assert lab.alive and s.iteration == 2
+        assert [n.title for n in s.notices].count("Records not saved") == 1

@@ -79,8 +79,8 @@ def served():
 
 
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc/net/tcp")
-def test_serve_binds_loopback_prints_the_url_and_stops_cleanly(served):
-    s = served()
+def test_serve_binds_loopback_prints_the_url_and_stops_cleanly(served, tmp_path):
+    s = served("--records", str(tmp_path / "runs"))
     url = s.url()
     port = int(url.rsplit(":", 1)[1])
     assert url.startswith("http://127.0.0.1:")
@@ -89,6 +89,7 @@ def test_serve_binds_loopback_prints_the_url_and_stops_cleanly(served):
         assert r.status == 200
     assert s.stop(signal.SIGINT) == 0
     assert any("stopped" in line for line in s.out)
+    assert any(f"records are saved to {tmp_path / 'runs'}/" in line for line in s.out)
     assert not any("Traceback" in line for line in s.err)
 
 
@@ -100,6 +101,13 @@ def test_serve_on_all_interfaces_warns(served):
     assert listen_addresses(port) == {"0.0.0.0"}
     assert any("warning" in line and "all network interfaces" in line for line in s.err)
     assert s.stop(signal.SIGTERM) == 0
+
+
+def test_a_records_path_that_is_a_file_is_a_usage_error(tmp_path):
+    (tmp_path / "f").write_text("x")
+    r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--records", str(tmp_path / "f")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a directory" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_bad_port_is_a_usage_error():

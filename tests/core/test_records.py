@@ -1,0 +1,57 @@
+"""core.records: a trial's records are on disk as soon as each iteration has run."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from core.records import TrialJournal
+from core.servo import IterationRecord, ServoRunner, TrialConfig
+
+SMALL = dict(width_px=320, height_px=240, start_offset=(20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01), max_iterations=5)
+
+
+def _rows(path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
+    cfg = TrialConfig(**SMALL)
+    runner = ServoRunner(cfg)
+    journal = TrialJournal(tmp_path, "t", cfg, trial_id=3)
+    for k, rec in enumerate(runner.run()):
+        journal.append(rec)
+        rows = _rows(journal.csv_path)  # read while the writer is still open, as after a crash
+        assert rows[0] == list(IterationRecord.FIELDS) and len(rows) == k + 2
+        np.testing.assert_allclose(np.array(rows[-1], float), rec.row(), rtol=1e-15)
+    meta = json.loads(journal.meta_path.read_text())
+    assert meta["status"] == "running" and meta["trial_id"] == 3 and "summary" not in meta
+    assert meta["config"]["start_offset"] == list(cfg.start_offset) and meta["config"]["gains"]["lam"] == cfg.gains.lam
+    journal.close("stopped", runner.summary())
+    journal.close("again")  # a second close changes nothing
+    meta = json.loads(journal.meta_path.read_text())
+    assert meta["status"] == "stopped" and meta["iterations_saved"] == len(runner.records) == 5
+    assert meta["summary"]["stop_reason"] == runner.stop_reason
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_an_earlier_trial_is_never_overwritten(tmp_path):
+    cfg = TrialConfig(**SMALL)
+    first = TrialJournal(tmp_path, "t", cfg)
+    second = TrialJournal(tmp_path / "new", "t", cfg)  # the folder is made
+    third = TrialJournal(tmp_path, "t", cfg)
+    assert first.csv_path.name == "t.csv" and third.csv_path.name == "t-1.csv"
+    assert third.meta_path.name == "t-1.json" and second.csv_path.parent.name == "new"
+    for j in (first, second, third):
+        j.close("ended")
+
+
+def test_an_unwritable_folder_fails_loudly(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OSError):
+        TrialJournal(blocker, "t", TrialConfig(**SMALL))
