@@ -380,7 +380,7 @@ class PhotometricFeature:
 
     def light_gain(self, image: NDArray) -> float:
         """The light gain the error divides the current ``image`` by (1 without light compensation)."""
-        return self._gain(crop(np.asarray(image, np.float32), self.border))[0]
+        return self._gain(crop(np.asarray(image), self.border))[0]
 
     def compensated(self, image: NDArray) -> NDArray[np.float32]:
         """The current image as float, smoothed as the reference is, light-compensated when enabled."""

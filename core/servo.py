@@ -759,6 +759,15 @@ class ServoRunner:
             return True
         return False
 
+    @property
+    def residual_ratio(self) -> float | None:
+        """The last iteration's e_I^2 per pixel over what the sensor noise explains (1 at a perfect
+        match; :attr:`StopRule.residual_ratio`). None before the first iteration and while the
+        error compares blurred or smoothed images, whose noise is not the sensor's."""
+        if not self.records or self.last_image is None or self.photometric.blur_px > 0:
+            return None
+        return self._residual_ratio(self.records[-1].eI_per_pixel)
+
     def _residual_ratio(self, eI: float) -> float:
         """e_I^2 per pixel (eq. 6) over what the sensor noise alone leaves at a perfect match: the
         current frame's noise variance over the light gain squared plus I*'s over its frames."""

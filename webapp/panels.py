@@ -564,7 +564,8 @@ class LabPanels:
             e = r.error_um_deg
             lines.append(f"error x {e[0]:.2f} y {e[1]:.2f} z {e[2]:.2f} µm · "
                          f"rx {e[3]:.3f} ry {e[4]:.3f} rz {e[5]:.3f} °")
-            lines.append(f"e_I/px {r.eI_per_pixel:.4g} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
+            residual = "" if snap.residual_ratio is None else f" ({snap.residual_ratio:.2f}× the noise)"
+            lines.append(f"e_I/px {r.eI_per_pixel:.4g}{residual} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
                          f" · z from {escape(snap.z_source)}")
         if snap.light_schedule:
             lines.append("light steps: " + ", ".join(f"{lv:g} at {it}" for it, lv in snap.light_schedule))

@@ -140,6 +140,7 @@ def test_a_drift_out_of_focus_is_a_divergence_with_its_reason():
 def test_runner_is_steppable():
     runner = ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=3, **SMALL))
     assert not runner.done and runner.records == [] and runner.error_image() is None
+    assert runner.residual_ratio is None
     poses = []
     for k in range(3):
         rec = runner.step()
@@ -635,9 +636,9 @@ def test_a_biased_fixed_point_is_not_called_converged(compensated):
     residual then stays above the sensor noise, and the trial must say so, not converge."""
     runner = ServoRunner(scenario_config("paper-light", light_steps=((8, 0.95),), light_compensation=compensated))
     list(runner.run())
-    ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
     if compensated:
-        assert runner.converged and ratio < 1.1
+        assert runner.converged and 0.8 < runner.residual_ratio < 1.1
     else:
         assert not runner.converged and runner.stop_reason.startswith("stalled: the steps settled")
+        ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
         assert f"{ratio:.1f}x what the sensor noise explains" in runner.stop_reason and ratio > 1.25

@@ -77,6 +77,7 @@ def test_images_and_status_follow_the_trial(app, gui, panels):
     assert p.error_view.image.shape[0] > 494  # image + colour legend
     assert f"Iteration {s.iteration}" in p.status.content
     assert "error x" in p.status.content
+    assert s.residual_ratio is None and "× the noise" not in p.status.content  # blurred references
 
 
 def test_status_shows_the_refinement_phase(app, gui, panels):
@@ -86,6 +87,7 @@ def test_status_shows_the_refinement_phase(app, gui, panels):
         s = gui.click(p.step_button)
     assert s.refining_since is not None and not s.done, s.stop_reason
     assert f"refining since iteration {s.refining_since}" in p.status.content
+    assert 0.8 < s.residual_ratio < 1.25 and f"({s.residual_ratio:.2f}× the noise)" in p.status.content
 
 
 def test_light_compensation_toggle_rearms_the_trial_with_the_raw_errors(app, gui, panels):
