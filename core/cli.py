@@ -48,6 +48,16 @@ def _light_step(text: str) -> tuple[int, float]:
     return step
 
 
+def _plot_path(text: str) -> Path:
+    """Where a trial's figure goes: a .png, .pdf or .svg path in an existing folder."""
+    path = Path(text)
+    if path.suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .png, .pdf or .svg")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{str(path.parent)!r} is not an existing folder")
+    return path
+
+
 def _records_path(text: str) -> Path:
     """Where per-iteration records go: a .csv or .parquet path (checked before any trial runs)."""
     path = Path(text)
@@ -84,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the microscope's perspective centre above the focal plane in mm (default 100)")
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
+    t.add_argument("--plot", type=_plot_path, metavar="FILE",
+                   help="the trial as a Fig. 4-style figure (.png, .pdf, .svg): velocities, pose error, "
+                        "e_I and e_G, the die's trajectory")
 
     s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
     s.add_argument("--noise", type=_nonneg, default=1.0)
@@ -182,6 +195,12 @@ def cmd_trial(args) -> int:
     summary = runner.summary()
     if args.out is not None:
         write_records(args.out, runner)
+    if args.plot is not None:
+        from core.reproduce import fig4, trial_result
+
+        c = runner.config
+        fig4(args.plot, trial_result("trial", "hvslab trial", runner),
+             title=f"{c.scenario} · {c.method} (seed {c.seed})")
     if args.json:
         print(json.dumps(summary))
     else:

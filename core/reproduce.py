@@ -139,9 +139,15 @@ def run_trial(run: Run, die=None, snapshots: tuple[int, ...] = SNAPSHOT_ITERATIO
             on_iteration(rec)
     if runner.records:
         errors[len(runner.records)] = runner.error_image().copy()
-    return TrialResult(run.key, run.what, run.config, runner.summary(), list(runner.records),
+    return trial_result(run.key, run.what, runner, initial, errors)
+
+
+def trial_result(key: str, what: str, runner: ServoRunner, initial_image: np.ndarray | None = None,
+                 error_images: dict[int, np.ndarray] | None = None) -> TrialResult:
+    """What the figures need of a finished (or stopped) runner's trial."""
+    return TrialResult(key, what, runner.config, runner.summary(), list(runner.records),
                        np.array(runner.trajectory, float).reshape(-1, 3),
-                       np.asarray(runner.desired_image, np.float32).copy(), initial, errors)
+                       np.asarray(runner.desired_image, np.float32).copy(), initial_image, error_images or {})
 
 
 # -- analysis -------------------------------------------------------------------------------
@@ -295,7 +301,7 @@ def fig3(path: Path, z_m: np.ndarray, G: np.ndarray, analysis: dict) -> None:
     fig.savefig(path)
 
 
-def fig4(path: Path, t: TrialResult) -> None:
+def fig4(path: Path, t: TrialResult, title: str = "Fig. 4: 6-DoF positioning, hybrid visual servoing") -> None:
     fig = _figure(11.0, 8.0)
     a = fig.add_subplot(2, 2, 1)
     _plot_velocities(a, t)
@@ -324,7 +330,7 @@ def fig4(path: Path, t: TrialResult) -> None:
     d.set_ylabel("y_c (mm)")
     d.set_zlabel("z_c (mm)")
     d.set_title("(d) die trajectory in the camera frame")
-    fig.suptitle(f"Fig. 4: 6-DoF positioning, hybrid visual servoing ({_status(t)})")
+    fig.suptitle(f"{title} ({_status(t)})")
     fig.savefig(path)
 
 

@@ -625,7 +625,8 @@ class ServoRunner:
             parts.append(f"not settled on {', '.join(n for n, _ in self._unsettled)} (estimated remaining {est})")
         if self.records and self.gradient.G_desired > 0:
             ratio = self.records[-1].G_per_pixel / self.gradient.G_desired
-            parts.append(f"G at {100 * ratio:.0f} % of G*" + (": the die is still out of focus" if ratio < 0.5 else ""))
+            pct = f"{100 * ratio:.0f}" if ratio >= 0.1 else f"{100 * ratio:.2g}"
+            parts.append(f"G at {pct} % of G*" + (": the die is still out of focus" if ratio < 0.5 else ""))
         return "; ".join(parts) or "the stop test's window was not yet full"
 
     def _command_base(self, q: Array) -> Array:

@@ -76,6 +76,8 @@ def _assert_usage_error(argv):
     ["sweep-z", "--noise=abc"],
     ["bench", "--max-iter=-3"],
     ["bench", "--repeat=0"],
+    ["trial", "--plot=trial.jpg"],
+    ["trial", "--plot=/no/such/folder/trial.png"],
 ], ids=lambda a: " ".join(a) or "<no args>")
 def test_bad_arguments(argv):
     _assert_usage_error(argv)
@@ -162,6 +164,13 @@ def test_trial_json_and_csv(tmp_path):
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == IterationRecord.FIELDS
     assert len(rows) == 4 and [int(float(r[0])) for r in rows[1:]] == [0, 1, 2]
+
+
+def test_trial_plot(tmp_path):
+    path = tmp_path / "trial.png"
+    rc, out, err = _run(["trial", "--json", "--max-iter", "3", "--plot", str(path)])
+    assert rc == 0 and err == ""
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
 
 
 def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):

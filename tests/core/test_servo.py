@@ -163,7 +163,7 @@ def test_iteration_limit_says_what_was_missing(z_um, out_of_focus):
     named = reason.split("not settled on ")[1].split(" (")[0].split(", ")
     assert named == [name for name, _ in runner._unsettled] and "rz" in named
     ratio = runner.records[-1].G_per_pixel / runner.gradient.G_desired
-    assert f"G at {100 * ratio:.0f} % of G*" in reason
+    assert f"G at {100 * ratio:.0f} % of G*" in reason if ratio >= 0.1 else f"G at {100 * ratio:.2g} % of G*" in reason
     assert (ratio < 0.5) == out_of_focus == ("still out of focus" in reason)
 
 
