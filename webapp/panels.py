@@ -286,6 +286,11 @@ class LabPanels:
             self._on_click(self.download_csv, self._send_csv, in_order=False)
             self.save_images = gui.add_button("Save images (PNG)", icon=viser.Icon.PHOTO_DOWN)
             self._on_click(self.save_images, self._send_png, in_order=False)
+            folder = self.lab.settings.records_dir
+            self.records_note = gui.add_markdown(
+                f"Every trial is also saved as it runs, in `{folder}` on the server (one CSV and one JSON per trial)."
+                if folder is not None else "This lab keeps its trials in memory only: download them here "
+                "(`hvslab serve` saves them as they run unless started with `--no-records`).")
 
     def _build_images(self, gui: viser.GuiApi, snap: LabSnapshot) -> None:
         q = self.layout.jpeg_quality

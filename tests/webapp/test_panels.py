@@ -43,8 +43,10 @@ def test_layout_exists(app):
     p = app.panels
     for h in (p.start_button, p.pause_button, p.step_button, p.reset_button, p.method, p.preset, p.random_start,
               p.lam, p.lam_z, p.mu, p.light, p.step_level, p.light_step_now, p.step_iteration, p.schedule_step,
-              p.noise, p.speed, p.as_fast, p.download_csv, p.save_images, *p.desired):
+              p.noise, p.speed, p.as_fast, p.download_csv, p.save_images, p.compensation, p.records_note,
+              *p.desired):
         assert h.visible
+    assert "memory only" in p.records_note.content  # the test app saves nothing to disk
     assert [h.label for h in p.desired] == ["x (µm)", "y (µm)", "z (µm)", "rx (°)", "ry (°)", "rz (°)"]
     assert [(h.min, h.max) for h in p.desired] == [(r.lo, r.hi) for r in POSE_RANGES]
     assert (p.light.min, p.light.max) == LIGHT_RANGE
@@ -299,6 +301,17 @@ def test_downloads(app, gui, panels):
     # Pressing the buttons with nobody connected is harmless.
     gui.click(panels.download_csv)
     gui.click(panels.save_images)
+
+
+def test_the_records_panel_says_where_trials_are_saved(tmp_path):
+    from tests.webapp.conftest import start_app
+
+    server, app = start_app(records_dir=str(tmp_path))
+    try:
+        assert f"saved as it runs, in `{tmp_path}`" in app.panels.records_note.content
+    finally:
+        app.close()
+        server.stop()
 
 
 def test_checked_number():
