@@ -16,7 +16,8 @@ from core.servo import IterationRecord, TrialConfig
 class TrialJournal:
     """One trial on disk: ``<stem>.csv`` (header :attr:`IterationRecord.FIELDS`, one row per
     iteration, handed to the OS after every row) and ``<stem>.json`` (the trial's configuration,
-    and once it has ended its status and :meth:`core.servo.ServoRunner.summary`).
+    the changes :meth:`note` records, and once it has ended its status and
+    :meth:`core.servo.ServoRunner.summary`).
 
     A killed or crashed process leaves every finished iteration in the CSV. Rows are not
     fsync'ed (that costs milliseconds per iteration), so a power cut may lose the last few.
@@ -51,6 +52,11 @@ class TrialJournal:
         self._rows.writerow(record.row())
         self._file.flush()
         self.rows += 1
+
+    def note(self, iteration: int, what: str, value: Any) -> None:
+        """Record a change made while the trial runs (a new target, gains, ...) before ``iteration``."""
+        self._meta.setdefault("changes", []).append({"before_iteration": iteration, what: value})
+        self._write_meta()
 
     def close(self, status: str, summary: dict | None = None) -> None:
         """End the trial's files with ``status`` (why the journal ends) and its summary."""

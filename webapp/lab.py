@@ -559,6 +559,7 @@ class LabState:
             if gains != r.gains:
                 r.set_gains(gains)
                 self._config = replace(self._config, gains=gains)
+                self._journal_note("gains", {"lam": gains.lam, "lam_z": gains.lam_z, "mu": gains.mu})
         elif isinstance(cmd, SetDesiredAxis):
             if not (0 <= cmd.axis < 6):
                 raise ValueError(f"axis must be 0-5, not {cmd.axis}")
@@ -605,6 +606,7 @@ class LabState:
                 raise ValueError(f"noise must be a number in [{lo:g}, {hi:g}], not {cmd.scale!r}")
             r.microscope.noise_scale = float(cmd.scale)
             self._config = replace(self._config, noise=float(cmd.scale))
+            self._journal_note("noise", float(cmd.scale))
         elif isinstance(cmd, SetSpeed):
             v = cmd.iterations_per_s
             if v is not None:
@@ -662,6 +664,15 @@ class LabState:
             self._notice("Records not saved", f"{exc}; from now on this session keeps them in memory only "
                          "(Download CSV still works)", "error")
 
+    def _journal_note(self, what: str, value) -> None:
+        """A change to the running trial, in its JSON (light levels are in every CSV row)."""
+        if self._journal is None:
+            return  # no iteration saved yet: the journal will open with the changed config
+        try:
+            self._journal.note(self._runner.iteration, what, value)
+        except OSError as exc:
+            self._notice("Records not saved", f"{self._journal.meta_path}: {exc}", "error")
+
     def _end_journal(self, status: str, summary: dict | None = None) -> None:
         """Close this trial's files, with the runner's summary unless one is given."""
         j, self._journal = self._journal, None
@@ -705,6 +716,7 @@ class LabState:
         else:
             r.set_desired(pose)
             self._config = config
+            self._journal_note("desired_pose_m_rad", list(config.desired))
         self._desired_version += 1
         self._desired_origin = origin
 

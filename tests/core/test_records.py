@@ -31,6 +31,8 @@ def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
     meta = json.loads(journal.meta_path.read_text())
     assert meta["status"] == "running" and meta["trial_id"] == 3 and "summary" not in meta
     assert meta["config"]["start_offset"] == list(cfg.start_offset) and meta["config"]["gains"]["lam"] == cfg.gains.lam
+    journal.note(5, "noise", 0.5)
+    assert json.loads(journal.meta_path.read_text())["changes"] == [{"before_iteration": 5, "noise": 0.5}]
     journal.close("stopped", runner.summary())
     journal.close("again")  # a second close changes nothing
     meta = json.loads(journal.meta_path.read_text())

@@ -307,6 +307,14 @@ def test_every_trial_is_saved_as_it_runs_and_ends_with_its_summary(tmp_path):
         assert rows[0] == list(IterationRecord.FIELDS) and len(rows) == 1 + s.iteration == 4
         assert [float(v) for v in rows[-1]] == pytest.approx(s.records[-1].row(), rel=1e-12)
         assert json.loads(csv_path.with_suffix(".json").read_text())["status"] == "running"
+        lab.post(SetGains(lam=10.0))  # changes while the trial runs are noted with the iteration
+        lab.post(SetNoise(0.5))
+        lab.post(SetDesiredPose((0.0, 0.0, 50e-6, 0.0, 0.0, 0.0), origin="test"))
+        lab.sync()
+        changes = json.loads(csv_path.with_suffix(".json").read_text())["changes"]
+        assert changes == [{"before_iteration": 3, "gains": {"lam": 10.0, "lam_z": 20.0, "mu": 0.01}},
+                           {"before_iteration": 3, "noise": 0.5},
+                           {"before_iteration": 3, "desired_pose_m_rad": [0.0, 0.0, 50e-6, 0.0, 0.0, 0.0]}]
         lab.post(Reset())  # re-armed before it ended: the trial's files are closed with its summary
         lab.post(Start())
         s = lab.wait_for(lambda s: s.done)
