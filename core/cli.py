@@ -112,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--one-core", action="store_true",
                    help="run the loop's side work inline instead of on a worker thread (for comparison)")
 
+    pl = sub.add_parser("plot", help="a Fig. 4-style figure of saved records (the web lab's or trial --out's CSV)")
+    pl.add_argument("records", type=Path, help="a records CSV")
+    pl.add_argument("--out", type=_plot_path, help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)")
+
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
@@ -267,7 +271,34 @@ def cmd_serve(args) -> int:
     return 0
 
 
-COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "serve": cmd_serve}
+def cmd_plot(args) -> int:
+    """Re-plot saved records; the JSON beside a web-lab CSV gives the trial's status."""
+    from core.records import read_records
+    from core.reproduce import TrialResult, fig4
+    from core.servo import TrialConfig
+
+    if not args.records.is_file():
+        raise UsageError(f"{args.records}: no such file")
+    try:
+        records = read_records(args.records)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{args.records}: {exc}") from None
+    if not records:
+        raise UsageError(f"{args.records}: no iterations in it")
+    meta_path = args.records.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    summary = meta.get("summary") or {"converged": False, "iterations": len(records)}
+    title = f"{args.records.stem}" + (f" · {meta['status']}" if "status" in meta else "")
+    errors_m = np.array([r.error_um_deg[:3] for r in records]) * 1e-6
+    trial = TrialResult("plot", str(args.records), TrialConfig(), summary, records, errors_m,
+                        np.zeros((1, 1), np.float32), None)
+    out = args.out if args.out is not None else args.records.with_suffix(".png")
+    fig4(out, trial, title=title, trajectory_title="(d) die position from the target (camera frame)")
+    print(f"wrote {out}")
+    return 0
+
+
+COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "serve": cmd_serve, "plot": cmd_plot}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -74,5 +74,18 @@ class TrialJournal:
         os.replace(tmp, self.meta_path)
 
 
+def read_records(path: str | os.PathLike) -> list[IterationRecord]:
+    """The records of a CSV that :class:`TrialJournal` or ``hvslab trial --out`` wrote."""
+    with open(path, newline="") as f:
+        rows = csv.reader(f)
+        header = next(rows, None)
+        if header is None or tuple(header) != IterationRecord.FIELDS:
+            raise ValueError(f"{os.fspath(path)}: not an hvslab records CSV (its header is not IterationRecord.FIELDS)")
+        try:
+            return [IterationRecord.from_row(r) for r in rows if r]
+        except ValueError as exc:
+            raise ValueError(f"{os.fspath(path)}: a row is not a record ({exc})") from None
+
+
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")

@@ -301,7 +301,8 @@ def fig3(path: Path, z_m: np.ndarray, G: np.ndarray, analysis: dict) -> None:
     fig.savefig(path)
 
 
-def fig4(path: Path, t: TrialResult, title: str = "Fig. 4: 6-DoF positioning, hybrid visual servoing") -> None:
+def fig4(path: Path, t: TrialResult, title: str = "Fig. 4: 6-DoF positioning, hybrid visual servoing",
+         trajectory_title: str = "(d) die trajectory in the camera frame") -> None:
     fig = _figure(11.0, 8.0)
     a = fig.add_subplot(2, 2, 1)
     _plot_velocities(a, t)
@@ -329,7 +330,7 @@ def fig4(path: Path, t: TrialResult, title: str = "Fig. 4: 6-DoF positioning, hy
     d.set_xlabel("x_c (mm)")
     d.set_ylabel("y_c (mm)")
     d.set_zlabel("z_c (mm)")
-    d.set_title("(d) die trajectory in the camera frame")
+    d.set_title(trajectory_title)
     fig.suptitle(f"{title} ({_status(t)})")
     fig.savefig(path)
 

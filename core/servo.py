@@ -224,6 +224,14 @@ class IterationRecord:
                 self.G_per_pixel, self.sigma_px, self.focus_side, self.light_level, self.render_ms,
                 self.features_ms, self.control_ms, *self.pose]
 
+    @classmethod
+    def from_row(cls, values) -> IterationRecord:
+        """The record :meth:`row` wrote (values in FIELDS order, numbers or their text)."""
+        v = [float(x) for x in values]
+        if len(v) != len(cls.FIELDS):
+            raise ValueError(f"a record has {len(cls.FIELDS)} values, not {len(v)}")
+        return cls(int(v[0]), tuple(v[1:7]), tuple(v[7:13]), *v[13:22], tuple(v[22:28]))
+
 
 def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
     die = die if die is not None else procedural_die()

@@ -173,6 +173,17 @@ def test_trial_plot(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
 
 
+def test_plot_saved_records(tmp_path):
+    records = tmp_path / "run.csv"
+    assert _run(["trial", "--json", "--max-iter", "3", "--out", str(records)])[0] == 0
+    rc, out, err = _run(["plot", str(records)])
+    assert rc == 0 and err == "" and (tmp_path / "run.png").read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "other.txt").write_text("not records\n")
+    for argv in (["plot", str(tmp_path / "missing.csv")], ["plot", str(tmp_path / "other.txt")],
+                 ["plot", str(records), "--out", str(tmp_path / "fig.gif")]):
+        _assert_usage_error(argv)
+
+
 def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):
     from core.servo import ServoRunner
 

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from core.records import TrialJournal
+from core.records import TrialJournal, read_records
 from core.servo import IterationRecord, ServoRunner, TrialConfig
 
 SMALL = dict(width_px=320, height_px=240, start_offset=(20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01), max_iterations=5)
@@ -39,6 +39,25 @@ def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
     assert meta["status"] == "stopped" and meta["iterations_saved"] == len(runner.records) == 5
     assert meta["summary"]["stop_reason"] == runner.stop_reason
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_saved_records_read_back_as_they_were(tmp_path):
+    cfg = TrialConfig(**SMALL)
+    runner = ServoRunner(cfg)
+    journal = TrialJournal(tmp_path, "t", cfg)
+    for rec in runner.run():
+        journal.append(rec)
+    back = read_records(journal.csv_path)  # before close: a crashed trial reads back too
+    assert [r.row() for r in back] == [r.row() for r in runner.records]
+    assert [type(r.iteration) for r in back] == [int] * 5
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="not an hvslab records CSV"):
+        read_records(bad)
+    short = tmp_path / "short.csv"
+    short.write_text(",".join(IterationRecord.FIELDS) + "\n1,2,3\n")
+    with pytest.raises(ValueError, match="a row is not a record"):
+        read_records(short)
 
 
 def test_an_earlier_trial_is_never_overwritten(tmp_path):
