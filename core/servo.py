@@ -230,6 +230,8 @@ class IterationRecord:
         v = [float(x) for x in values]
         if len(v) != len(cls.FIELDS):
             raise ValueError(f"a record has {len(cls.FIELDS)} values, not {len(v)}")
+        if not (math.isfinite(v[0]) and v[0] >= 0 and v[0] == int(v[0])):
+            raise ValueError(f"the iteration must be a whole number >= 0, not {values[0]!r}")
         return cls(int(v[0]), tuple(v[1:7]), tuple(v[7:13]), *v[13:22], tuple(v[22:28]))
 
 

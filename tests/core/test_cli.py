@@ -184,6 +184,31 @@ def test_plot_saved_records(tmp_path):
         _assert_usage_error(argv)
 
 
+_HEADER = ",".join(IterationRecord.FIELDS)
+
+
+@settings(derandomize=True, deadline=None, max_examples=40)
+@given(body=st.one_of(st.binary(max_size=300),
+                      st.text(max_size=300).map(lambda t: (_HEADER + "\n" + t).encode("utf-8", "surrogatepass")),
+                      st.lists(st.one_of(st.lists(st.floats().map(repr), min_size=28, max_size=28),
+                                         st.lists(st.sampled_from(["1", "x", "", "1e999"]), min_size=27, max_size=29)),
+                               min_size=1, max_size=3).map(
+                          lambda rows: (_HEADER + "\n" + "\n".join(",".join(r) for r in rows) + "\n").encode())))
+def test_plot_of_any_file_is_a_figure_or_one_clear_error(body):
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "records.csv"
+        path.write_bytes(body)
+        rc, out, err = _run(["plot", str(path), "--out", str(Path(d) / "fig.png")])
+        assert "Traceback" not in err
+        if rc == 0:
+            assert (Path(d) / "fig.png").stat().st_size > 0
+        else:
+            assert rc == 2 and err.startswith("hvslab: error: ") and err.count("\n") == 1
+
+
 def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):
     from core.servo import ServoRunner
 
