@@ -6,6 +6,7 @@ Recipe: DEVELOPERS.md (chromium flags, waiting for the client, finding viser's w
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -13,10 +14,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from core.servo import POSE_UNITS
 from tests.webapp.conftest import start_app
-from webapp.lab import Pause
+from webapp.lab import Pause, SetDesiredPose
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -295,3 +298,61 @@ def test_two_browsers_share_the_trial(lab_app, playwright, page):
     wait_shown_iteration(page, lambda k: k > n)
     click(page, "Pause")
     assert app.lab.alive
+
+
+def _rotation(wxyz) -> np.ndarray:
+    w, x, y, z = wxyz
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+POSE_LABELS = ("x (µm)", "y (µm)", "z (µm)", "rx (°)", "ry (°)", "rz (°)")
+
+
+def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
+    """A real mouse drag on the target gizmo (no Python call into its callbacks): the lab takes
+    the new target, keeps it servoable (clamped with a notice if need be) and the sliders follow."""
+    server, app = lab_app
+    re_arm(page, app)
+    app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
+    before = app.lab.sync().desired_pose
+    cam = next(iter(server.get_clients().values())).camera  # viser: OpenCV frame, wxyz camera-to-world
+    R, t = _rotation(cam.wxyz), np.asarray(cam.position)
+    box = page.locator("canvas").first.bounding_box()
+    f = (box["height"] / 2) / math.tan(cam.fov / 2)
+
+    def screen(p):
+        c = R.T @ (np.asarray(p) - t)
+        return box["x"] + box["width"] / 2 + f * c[0] / c[2], box["y"] + box["height"] / 2 + f * c[1] / c[2]
+
+    g = app.scene.gizmo
+    Rg, pg, s = _rotation(g.wxyz), np.asarray(g.position), app.scene.style.gizmo_scale_m
+    try:
+        for frac in (0.55, 0.7, 0.85, 1.0):  # points along the gizmo's x handle, dragged outwards
+            (u0, v0), (u1, v1) = screen(pg + Rg @ (frac * s, 0, 0)), screen(pg + Rg @ ((frac + 0.4) * s, 0, 0))
+            page.mouse.move(u0, v0)
+            page.mouse.down()
+            for k in range(1, 11):
+                page.mouse.move(u0 + (u1 - u0) * k / 10, v0 + (v1 - v0) * k / 10)
+                time.sleep(0.03)
+            page.mouse.up()
+            try:
+                s_after = app.lab.wait_for(lambda snap: snap.desired_pose != before, timeout=5)
+                break
+            except TimeoutError:
+                continue
+        else:
+            pytest.fail("no mouse drag on the gizmo changed the target")
+        assert app.lab.alive and app.lab.statics.limits.violation(s_after.desired_pose) == ""
+        want = np.asarray(s_after.desired_pose) / POSE_UNITS
+        deadline = time.monotonic() + 10
+        while True:
+            shown = [float(slider(page, label).get_attribute("aria-valuenow")) for label in POSE_LABELS]
+            if np.allclose(shown, want, atol=0.02):
+                break
+            assert time.monotonic() < deadline, f"the sliders show {shown}, the target is {want}"
+            time.sleep(0.2)
+    finally:
+        app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
+        app.lab.sync()
