@@ -166,6 +166,11 @@ def notify(server: viser.ViserServer, client: viser.ClientHandle | None, title: 
 _XYZ = ("#d62728", "#2ca02c", "#1f77b4")
 
 
+LOG_ERROR_FLOOR = np.array([1e-4] * 3 + [1e-6] * 3)
+"""Least |pose error| the log plot shows (µm, °): a tenth of the stage's 1 nm step and below its
+1 µrad (6e-5°); the records' rounding gives exact zeros, which a log axis cannot show."""
+
+
 def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[dict, ...]:
     out: list[dict] = [{"label": "iteration"}]
     for i, n in enumerate(names):
@@ -320,6 +325,11 @@ class LabPanels:
             _empty(7), _six_series("µm", "°", ("x", "y", "z", "rx", "ry", "rz")),
             title="Pose error (Fig. 4b)", scales={**x_lin, "t": {"auto": True}, "r": {"auto": True}},
             axes=_two_axes("µm", "°"), legend=quiet, height=h)
+        log = {"distr": 3, "log": 10}
+        self.log_error_plot = gui.add_uplot(
+            _empty(7), _six_series("µm", "°", ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|")),
+            title="|Pose error|, log: the convergence", scales={**x_lin, "t": log, "r": log},
+            axes=_two_axes("|µm|", "|°|"), legend=quiet, height=h)
         self.feature_plot = gui.add_uplot(
             _empty(3), ({"label": "iteration"},
                         {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
@@ -525,10 +535,11 @@ class LabPanels:
             eG = np.maximum(np.array([r.eG_per_pixel for r in recs], float), 1e-12)
             self.velocity_plot.data = (it, *v.T)
             self.error_plot.data = (it, *e.T)
+            self.log_error_plot.data = (it, *np.maximum(np.abs(e), LOG_ERROR_FLOOR).T)
             self.feature_plot.data = (it, eI, eG)
             self.light_plot.data = (it, np.array([r.light_level for r in recs], float))
         else:
-            self.velocity_plot.data = self.error_plot.data = _empty(7)
+            self.velocity_plot.data = self.error_plot.data = self.log_error_plot.data = _empty(7)
             self.feature_plot.data = _empty(3)
             self.light_plot.data = _empty(2)
         if snap.z_sweep is not None:

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from core.servo import POSE_UNITS
 from webapp.lab import LIGHT_RANGE, NOISE_RANGE, ClearLightSteps, SetDesiredPose, records_csv
-from webapp.panels import (GAIN_RANGES, POSE_RANGES, SPEED, LabPanels, checked_number, error_rgb, images_png)
+from webapp.panels import (GAIN_RANGES, LOG_ERROR_FLOOR, POSE_RANGES, SPEED, LabPanels, checked_number, error_rgb,
+                           images_png)
 
 HYPO = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 WILD = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([math.nan, math.inf, -math.inf,
@@ -284,6 +285,11 @@ def test_plots_follow_the_trial(app, gui, panels):
     x, eI, eG = p.feature_plot.data
     assert np.all(eI > 0) and np.all(eG > 0)
     assert list(p.light_plot.data[1]) == [r.light_level for r in s.records]
+    x, *logs = p.log_error_plot.data
+    e = np.array([r.error_um_deg for r in s.records])
+    assert list(x) == [0.0, 1.0, 2.0] and np.all(np.array(logs) > 0)  # a log axis needs > 0
+    np.testing.assert_array_equal(np.array(logs).T, np.maximum(np.abs(e), LOG_ERROR_FLOOR))
+    assert abs(logs[2][0] - 2000.0) < 1.0  # |z| from the paper-compare start, in µm
     s = gui.click(p.reset_button)
     p._last_plot = 0.0
     app.presenter.tick()
