@@ -336,3 +336,33 @@ def test_a_records_folder_that_cannot_be_written_is_reported_and_the_lab_goes_on
         s = lab.sync()
         assert lab.alive and s.iteration == 2
         assert [n.title for n in s.notices].count("Records not saved") == 1
+
+
+_ANY_COMMAND = st.sampled_from([Start(), Pause(), StepOnce(), StepOnce(), StepOnce(), Reset(), SetGains(lam=12.0),
+                                SetNoise(0.5), SetLight(1.3), SetMethod("intensity"), SetMethod("hybrid"),
+                                SetLightCompensation(False), SetLightCompensation(True),
+                                SetDesiredPose((1e-4, 0.0, 0.0, 0.0, 0.0, 0.0), origin="test"), RandomStart()])
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.lists(_ANY_COMMAND, min_size=1, max_size=12))
+def test_saved_trials_match_what_ran_whatever_the_commands(commands):
+    """Any sequence of commands: every saved trial's CSV holds exactly the iterations its JSON
+    counts, numbered from 0 without gaps, and the lab's shutdown closes the last one."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        with LabState(replace(FAST, records_dir=d, max_iterations=5)) as lab:
+            for cmd in commands:
+                lab.post(cmd)
+                lab.sync()
+            assert lab.alive
+        for meta_path in Path(d).glob("*.json"):
+            meta = json.loads(meta_path.read_text())
+            with open(meta_path.with_suffix(".csv"), newline="") as f:
+                rows = list(csv.reader(f))[1:]
+            assert meta["status"] != "running"  # closed when the lab shut down at the latest
+            assert len(rows) == meta["iterations_saved"] >= 1
+            iterations = [int(float(r[0])) for r in rows]
+            assert iterations == list(range(len(rows)))
