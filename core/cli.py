@@ -10,6 +10,7 @@ import argparse
 import csv
 import json
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -266,6 +267,13 @@ def cmd_serve(args) -> int:
         folder = Path(args.records).expanduser().resolve()
         if folder.exists() and not folder.is_dir():
             raise UsageError(f"--records {args.records}: not a directory")
+        try:  # a real write, not os.access: that one answers for the real uid, and yes for root
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=folder):
+                pass
+        except OSError as exc:
+            raise UsageError(f"--records {args.records}: cannot write there ({exc.strerror or exc}); "
+                             "use another folder or --no-records") from None
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
     serve(host=args.host, port=args.port, settings=settings)
     return 0

@@ -110,6 +110,13 @@ def test_a_records_path_that_is_a_file_is_a_usage_error(tmp_path):
     assert r.returncode == 2 and "not a directory" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux /proc, where nothing can be created")
+def test_a_records_folder_that_cannot_be_written_is_a_usage_error():
+    r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--records", "/proc/hvslab-records"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot write there" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_bad_port_is_a_usage_error():
     r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--port", "70000"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
