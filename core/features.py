@@ -373,11 +373,6 @@ class PhotometricFeature:
             return 1.0, True
         return cv2.mean(roi, lit)[0] / max(cv2.mean(crop(self.desired, self.border), lit)[0], 1e-6), True
 
-    @property
-    def desired_mean(self) -> float:
-        """Mean grey level of I* over the feature pixels."""
-        return self._desired_mean
-
     def light_gain(self, image: NDArray) -> float:
         """The light gain the error divides the current ``image`` by (1 without light compensation)."""
         return self._gain(crop(np.asarray(image), self.border))[0]
@@ -561,8 +556,10 @@ class GradientEnergyFeature:
         desired = np.asarray(desired, np.float32)
         self._desired = desired
         self._desired_mean = float(crop(desired, border).mean())
-        self._desired_noise_floor = DERIVATIVE_NOISE_GAIN * self._noise_var(self._mean_grey(desired)) / max(desired_frames, 1)
-        self.model = DefocusModel(desired, border, self._desired_noise_floor / DERIVATIVE_NOISE_GAIN)
+        self.desired_noise_variance = self._noise_var(self._mean_grey(desired)) / max(desired_frames, 1)
+        """Per-pixel noise variance of I* itself (grey^2): a frame's at I*'s mean grey over its frames."""
+        self._desired_noise_floor = DERIVATIVE_NOISE_GAIN * self.desired_noise_variance
+        self.model = DefocusModel(desired, border, self.desired_noise_variance)
         self.G_desired = gradient_energy(desired, border) - self._desired_noise_floor
         self._desired_g: NDArray[np.float32] | None = None
 

@@ -782,9 +782,9 @@ class ServoRunner:
     def _residual_ratio(self, eI: float) -> float:
         """e_I^2 per pixel (eq. 6) over what the sensor noise alone leaves at a perfect match: the
         current frame's noise variance over the light gain squared plus I*'s over its frames."""
-        image, f = self.last_image, self.photometric
-        expected = (self._noise_variance(cv2.mean(image)[0]) / f.light_gain(image) ** 2
-                    + self._noise_variance(f.desired_mean) / self.config.desired_frames)
+        image = self.last_image
+        expected = (self._noise_variance(cv2.mean(image)[0]) / self.photometric.light_gain(image) ** 2
+                    + self.gradient.desired_noise_variance)
         return eI / max(expected, QUANTISATION_VARIANCE_GREY2)
 
     def _defocus_drift(self) -> str:
