@@ -334,8 +334,8 @@ class ServoRunner:
         self._eI_reference = -1
         self._remaining: list[Array] = []
         self._remaining_std: list[Array] = []
-        self._unsettled: list[tuple[str, float]] = []
-        """Axes that failed the last stop test, with their window-mean remaining estimate (m, rad)."""
+        self._unsettled: list[tuple[int, float]] = []
+        """Axes (indices) that failed the last stop test, with their window-mean remaining estimate (m, rad)."""
         self._best_eI = math.inf
         self._diverging_streak = 0
         self._prev_pred_dG = 0.0
@@ -630,9 +630,8 @@ class ServoRunner:
         if self.refining_since is not None:
             parts.append(f"refining since iteration {self.refining_since}")
         if self._unsettled:
-            est = ", ".join(f"{name} {value / POSE_UNITS[AXES.index(name)]:.3g}{' µm' if AXES.index(name) < 3 else '°'}"
-                            for name, value in self._unsettled)
-            parts.append(f"not settled on {', '.join(n for n, _ in self._unsettled)} (estimated remaining {est})")
+            est = ", ".join(f"{AXES[i]} {value / POSE_UNITS[i]:.3g}{' µm' if i < 3 else '°'}" for i, value in self._unsettled)
+            parts.append(f"not settled on {', '.join(AXES[i] for i, _ in self._unsettled)} (estimated remaining {est})")
         if self.records and self.gradient.G_desired > 0:
             ratio = self.records[-1].G_per_pixel / self.gradient.G_desired
             pct = f"{100 * ratio:.0f}" if ratio >= 0.1 else f"{100 * ratio:.2g}"
@@ -740,7 +739,7 @@ class ServoRunner:
             within[2] = (self._z_peak is not None and self.focus_peak.full
                          and self._z_std * self.gradient.m <= rule.peak_converged_std_px
                          and abs(q_z - self._z_peak) <= self.focus_peak.dither_m + rule.noise_sigmas * self._z_std)
-        self._unsettled = [(AXES[i], float(recent.mean(axis=0)[i])) for i in np.flatnonzero(~within)]
+        self._unsettled = [(int(i), float(recent.mean(axis=0)[i])) for i in np.flatnonzero(~within)]
         if len(recent) == rule.window and np.all(within) and k >= rule.min_iterations:
             if self.refining_since is None and rule.refine_iterations > 0:
                 self._begin_refinement()

@@ -14,7 +14,7 @@ from core.cli import UsageError, write_records
 from core.control import Gains
 from core.scenarios import offsets_from_um_deg, scenario_config
 from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig, use_second_core
-from core.stage import UnreachablePose
+from core.stage import AXES, UnreachablePose
 
 SMALL = dict(width_px=320, height_px=240)
 NEAR = (20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01)  # a start offset a few iterations cannot fix
@@ -161,7 +161,7 @@ def test_iteration_limit_says_what_was_missing(z_um, out_of_focus):
     reason = runner.stop_reason
     assert reason.startswith("max iterations (12) reached without convergence: not settled on ")
     named = reason.split("not settled on ")[1].split(" (")[0].split(", ")
-    assert named == [name for name, _ in runner._unsettled] and "rz" in named
+    assert named == [AXES[i] for i, _ in runner._unsettled] and "rz" in named
     ratio = runner.records[-1].G_per_pixel / runner.gradient.G_desired
     assert f"G at {100 * ratio:.0f} % of G*" in reason if ratio >= 0.1 else f"G at {100 * ratio:.2g} % of G*" in reason
     assert (ratio < 0.5) == out_of_focus == ("still out of focus" in reason)
