@@ -720,11 +720,21 @@ class FocusPeak:
     ``max_dither_m`` caps it in metres: the runner passes :data:`MAX_DITHER_SCALE` times the
     projection distance (3.2 µm at Z = 0.1 m, a 0.01 px scale change at the frame corner);
     with a deep depth of field a blur-pixel dither would otherwise tilt the die.
+
+    The same image scale moves G itself: a die nearer the lens is magnified, its gradients per
+    pixel are smaller, and G(z) is the defocus peak times 1 + s (z - z0), s = d ln G / dz from
+    the scale alone (about -2/Z). So G peaks not at focus but s / (2 k m^2) below it (k the
+    peak's curvature in sigma^2): 0.007 µm at m = 40 px/mm, Z = 0.1 m, and 0.12 µm at m = 10
+    px/mm. With ``scale_slope_per_m`` = s the fit places z0 at focus (sigma = 0, where I* was
+    taken sharp: paper Sec. III-B); with 0 it places the peak of G.
     """
 
     def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 20,
-                 sigma_max_px: float = 0.4, dither_px: float = 0.128, max_dither_m: float = 3.2e-6):
+                 sigma_max_px: float = 0.4, dither_px: float = 0.128, max_dither_m: float = 3.2e-6,
+                 scale_slope_per_m: float = 0.0):
         self.model, self.m = model, m_px_per_m
+        self.scale_slope_per_m = scale_slope_per_m
+        """s = d ln G / dz from the image scale (1/m, along the stage's z): see the class docstring."""
         self.window, self.sigma_max_px = window, sigma_max_px
         self.dither_m = min(dither_px / m_px_per_m, max_dither_m)
         """Half amplitude of the z dither (m): 3.2 µm at the default 0.128 px and m = 40 px/mm."""
@@ -751,7 +761,8 @@ class FocusPeak:
 
     def _misfit(self, z: NDArray, G: NDArray, grid: NDArray) -> NDArray:
         """Sum of squared residuals of the best peak height a for each candidate z0 in ``grid``."""
-        shape = np.interp(self.m * np.abs(z[None, :] - grid[:, None]), self._sig, self._ratio)
+        dz = z[None, :] - grid[:, None]
+        shape = np.interp(self.m * np.abs(dz), self._sig, self._ratio) * (1.0 + self.scale_slope_per_m * dz)
         a = (shape @ G) / np.maximum(np.einsum("ij,ij->i", shape, shape), 1e-300)
         return np.sum((G[None, :] - a[:, None] * shape) ** 2, axis=1)
 
@@ -775,8 +786,9 @@ class FocusPeak:
         """(z0 in metres, curvature of the residual in G^2 / m^2, misfit per dof), or None.
 
         z0 is found on a grid of 0.032 px of blur around the samples (0.8 µm at m = 40 px/mm),
-        refined around the best point to 0.004 px and then to 0.0004 px (0.01 µm); the peak
-        height a is solved in closed form for each z0.
+        refined around the best point to 0.004 px and then to 0.0004 px (0.01 µm), and placed
+        between grid points at the vertex of the residual's parabola; the peak height a is
+        solved in closed form for each z0.
         """
         if len(self._z) < 6:
             return None
@@ -796,7 +808,9 @@ class FocusPeak:
         curv = (sse[i + 1] - 2 * sse[i] + sse[i - 1]) / h**2
         if curv <= 0:
             return None
-        z0 = grid[i]
+        # The vertex of the parabola through the three best grid points: the grid's 0.0004 px
+        # (0.01 µm at m = 40 px/mm) would otherwise round z0, as coarse as the peak's offset.
+        z0 = grid[i] - 0.5 * h * (sse[i + 1] - sse[i - 1]) / (curv * h**2)
         if min(np.sum(z < z0), np.sum(z > z0)) < 2:
             return None  # an extrapolated peak: wait for samples on both sides
         return float(z0), float(curv), float(sse[i] / max(len(z) - 2, 1))

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
 from core.features import (MAX_DITHER_SCALE, DefocusPlane, FocusPeak, FocusSide, GradientEnergyFeature,
-                           InteractionMode, Intrinsics, PhotometricFeature)
+                           InteractionMode, Intrinsics, PhotometricFeature, gradient_energy)
 from core.geometry import invert, rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.sample import Die, procedural_die
@@ -285,7 +285,7 @@ HANDOVER_SIGMA_PX = (1.0, 4.0)
 passes from G to intensity and back."""
 Z_RESPONSE_STEP_DITHERS = 4.0
 MIN_Z_RESPONSE_STEP_M = 12.8e-6
-"""The z response (:meth:`ServoRunner._measured_z_response`) is measured this many focus
+"""The z response (:meth:`ServoRunner._z_step_frames`) is measured this many focus
 dithers above and below the target, and at least this far (12.8 µm at the defaults): 8 frames
 a side gave the same L^T response as 16 within 5 % there, and within 5-60 % at the dither
 itself. The central difference cancels the blur however far it steps."""
@@ -399,16 +399,19 @@ class ServoRunner:
                                     max_dither_m=MAX_DITHER_SCALE * self.microscope.config.optics.projection_distance_m)
         if self.config.method == "hybrid" and self.target_blur_px <= TILTED_TARGET_BLUR_PX:
             step = max(Z_RESPONSE_STEP_DITHERS * self.focus_peak.dither_m, MIN_Z_RESPONSE_STEP_M)
-            self.photometric.set_z_response(self._measured_z_response(step))
+            frames = self._z_step_frames(step)
+            self.photometric.set_z_response(None if frames is None else (frames[0] - frames[1]) / np.float32(2.0 * step))
+            self.focus_peak.scale_slope_per_m = 0.0 if frames is None else self._scale_slope(frames, step)
         self._remaining, self._remaining_std = [], []
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
 
-    def _measured_z_response(self, step_m: float) -> NDArray[np.float32] | None:
-        """The image's change per metre of stage z at the desired pose (grey per m, full frame):
-        the difference of ``desired_frames`` frames grabbed ``step_m`` above and below it, or
-        None where the stage cannot go. The central difference cancels the defocus blur, even
-        in z about the focus, and leaves the image scale and whatever else z moves."""
+    def _z_step_frames(self, step_m: float) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+        """Mean frames (``desired_frames`` each) grabbed ``step_m`` above and below the desired
+        pose, or None where the stage cannot go. Their difference over 2 ``step_m`` is the
+        image's change per metre of stage z (the z response, grey per m, full frame): the
+        central difference cancels the defocus blur, even in z about the focus, and leaves the
+        image scale and whatever else z moves."""
         q = np.asarray(self.desired_pose, float)
         frames = []
         for sign in (1.0, -1.0):
@@ -416,7 +419,16 @@ class ServoRunner:
             if not self.stage.geometry.reachable(pose, self.stage.limits)[0]:
                 return None
             frames.append(self._mean_frame(pose))
-        return (frames[0] - frames[1]) / np.float32(2.0 * step_m)
+        return frames[0], frames[1]
+
+    def _scale_slope(self, frames: tuple[NDArray[np.float32], NDArray[np.float32]], step_m: float) -> float:
+        """s = d ln G / dz from the image scale alone (1/m, :class:`core.features.FocusPeak`):
+        (G+ - G-) / ((G+ + G-) step) over the frames ``step_m`` above and below the in-focus
+        desired pose. The defocus blurs both alike (eq. 15 is symmetric) and cancels from the
+        ratio. At the defaults -0.0157/mm (std 0.0035, seeds 0-7), against -0.0175/mm from
+        noiseless renders 1 µm apart and -2/Z = -0.02/mm."""
+        G_up, G_down = (gradient_energy(f, self.gradient.border) for f in frames)
+        return float((G_up - G_down) / ((G_up + G_down) * step_m)) if G_up + G_down > 0 else 0.0
 
     def _mean_frame(self, pose: Array) -> NDArray[np.float32]:
         """The mean of ``desired_frames`` frames grabbed at stage pose ``pose``."""

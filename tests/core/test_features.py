@@ -624,24 +624,42 @@ def test_focus_peak_dither_is_in_blur_pixels_up_to_its_cap(smooth_model, m, dith
     assert FocusPeak(smooth_model, m).dither_m == pytest.approx(dither_m)
 
 
-def _dithered_samples(peak: FocusPeak, z0: float, n: int, noise: float, seed: int = 0):
-    """Samples as the servo takes them: alternating dither about a setpoint drifting onto z0."""
+def _dithered_samples(peak: FocusPeak, z0: float, n: int, noise: float, seed: int = 0, scale_slope: float = 0.0):
+    """Samples as the servo takes them: alternating dither about a setpoint drifting onto z0,
+    focus at z0, G scaled by 1 + ``scale_slope`` (z - z0) as the image scale does."""
     rng = np.random.default_rng(seed)
     G0 = 50.0
     for i in range(n):
         z = z0 + 0.5 * peak.dither_m * np.exp(-i / 5) + peak.dither_m * (1 if i % 2 else -1)
-        G = G0 * peak.model.G(peak.m * abs(z - z0)) / peak.model.G0 + noise * rng.standard_normal()
-        peak.add(z, G, sigma_px=peak.m * abs(z - z0))
+        G = G0 * peak.model.G(peak.m * abs(z - z0)) / peak.model.G0 * (1 + scale_slope * (z - z0))
+        peak.add(z, G + noise * rng.standard_normal(), sigma_px=peak.m * abs(z - z0))
 
 
-def test_focus_peak_finds_a_noiseless_peak_to_its_grid(smooth_model):
+def test_focus_peak_finds_a_noiseless_peak_between_its_grid_points(smooth_model):
     peak = FocusPeak(smooth_model, M_PX_PER_M, window=20)
-    z0 = 1.234e-6
+    z0 = 1.2345e-6  # 0.0494 px of blur: between points of the 0.0004 px grid
     _dithered_samples(peak, z0, 20, noise=0.0)
     est = peak.estimate(0.0)
     assert est is not None
-    assert abs(est[0] - z0) <= 0.0004 / M_PX_PER_M  # the fine grid: 1/20 of 0.008 px
+    assert abs(est[0] - z0) <= 0.05 * 0.0004 / M_PX_PER_M  # a twentieth of the fine grid's step
     assert FocusPeak.with_std(peak.fit(), 0.0) == est
+
+
+@pytest.mark.parametrize("m", [40e3, 10e3])
+def test_focus_peak_with_the_scale_slope_places_focus_not_the_peak_of_G(smooth_model, m):
+    """The image scale tilts G(z) by 1 + s (z - z0): G peaks s / (2 k m^2) off focus (k the
+    peak's curvature in sigma^2). Told s, the fit finds focus; not told, it finds G's peak."""
+    s = -20.0  # 1/m: -2/Z at Z = 0.1 m
+    z0 = 0.3e-6
+    k = -(smooth_model.G(0.05) / smooth_model.G0 - 1) / 0.05**2  # G(sigma) ~ G0 (1 - k sigma^2)
+    peak_offset = s / (2 * k * m**2)
+    found = {}
+    for slope in (0.0, s):
+        peak = FocusPeak(smooth_model, m, window=40, scale_slope_per_m=slope)
+        _dithered_samples(peak, z0, 40, noise=0.0, scale_slope=s)
+        found[slope] = peak.estimate(0.0)[0]
+    assert abs(found[s] - z0) < 0.05 * abs(peak_offset)
+    assert found[0.0] - z0 == pytest.approx(peak_offset, rel=0.2)
 
 
 @pytest.mark.parametrize("seed", range(4))

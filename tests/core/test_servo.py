@@ -12,6 +12,7 @@ import pytest
 
 from core.cli import UsageError, write_records
 from core.control import Gains
+from core.features import gradient_energy
 from core.scenarios import offsets_from_um_deg, scenario_config
 from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig, use_second_core
 from core.stage import AXES, UnreachablePose
@@ -364,15 +365,32 @@ def test_a_target_3_mm_off_the_pivot_is_not_shaken_by_the_focus_dither():
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036, err
 
 
+def test_scale_slope_of_G_matches_a_finite_difference_of_noiseless_renders():
+    """s = d ln G / dz (the image scale's share, FocusPeak's tilt of the G peak), measured at
+    teaching from noisy frames 12.8 µm above and below focus, against a 1 µm central
+    difference of G over noiseless, unquantised renders; both near -2/Z."""
+    runner = ServoRunner(TrialConfig(seed=0))
+    m = runner.microscope
+    q = np.asarray(runner.desired_pose, float)
+    G = []
+    for dz in (1e-6, -1e-6):
+        albedo = m.defocused_albedo(m.die_in_camera(q + dz * np.eye(6)[2]))
+        G.append(gradient_energy(albedo, runner.gradient.border))
+    truth = (G[0] - G[1]) / (2e-6 * 0.5 * (G[0] + G[1]))
+    Z = m.config.optics.projection_distance_m
+    assert -2.5 / Z < truth < -1.5 / Z
+    assert runner.focus_peak.scale_slope_per_m == pytest.approx(truth, rel=0.4)
+
+
 def test_no_z_response_where_the_stage_cannot_step_about_the_target(small_runner):
     """At z = 3 mm, the stage's upper limit, there is no room above the target to measure the
     response: the law falls back on L_I's vz column."""
     r = small_runner
-    assert r._measured_z_response(12.8e-6) is not None
+    assert r._z_step_frames(12.8e-6) is not None
     taught = r.desired_pose
     try:
         r.desired_pose = np.array([0.0, 0.0, 3e-3, 0.0, 0.0, 0.0])
-        assert r._measured_z_response(12.8e-6) is None
+        assert r._z_step_frames(12.8e-6) is None
     finally:
         r.desired_pose = taught
 
