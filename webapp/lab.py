@@ -659,10 +659,7 @@ class LabState:
                 self._journal = TrialJournal(folder, stem, c, trial_id=self._trial_id, light_steps=self._schedule)
             self._journal.append(rec)
         except OSError as exc:  # a full or read-only disk must not stop the servo
-            self._journal = None
-            self.settings = replace(self.settings, records_dir=None)
-            self._notice("Records not saved", f"{exc}; from now on this session keeps them in memory only "
-                         "(Download CSV still works)", "error")
+            self._stop_records(exc)
 
     def _journal_note(self, what: str, value) -> None:
         """A change to the running trial, in its JSON (light levels are in every CSV row)."""
@@ -671,7 +668,14 @@ class LabState:
         try:
             self._journal.note(self._runner.iteration, what, value)
         except OSError as exc:
-            self._notice("Records not saved", f"{self._journal.meta_path}: {exc}", "error")
+            self._stop_records(exc)
+
+    def _stop_records(self, exc: OSError) -> None:
+        """After a failed write, keep this session's records in memory only, saying so once."""
+        self._journal = None
+        self.settings = replace(self.settings, records_dir=None)
+        self._notice("Records not saved", f"{exc}; from now on this session keeps them in memory only "
+                     "(Download CSV still works)", "error")
 
     def _end_journal(self, status: str, summary: dict | None = None) -> None:
         """Close this trial's files, with the runner's summary unless one is given."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 import threading
 from dataclasses import replace
 
@@ -336,6 +337,22 @@ def test_a_records_folder_that_cannot_be_written_is_reported_and_the_lab_goes_on
         s = lab.sync()
         assert lab.alive and s.iteration == 2
         assert [n.title for n in s.notices].count("Records not saved") == 1
+
+
+def test_a_records_folder_lost_mid_trial_is_reported_once(tmp_path):
+    folder = tmp_path / "records"
+    with LabState(replace(FAST, records_dir=str(folder))) as lab:
+        lab.post(StepOnce())
+        lab.sync()
+        shutil.rmtree(folder)  # the JSON's next atomic rewrite fails
+        lab.post(SetGains(lam=10.0))
+        lab.post(SetNoise(0.5))
+        lab.post(SetGains(lam=12.0))
+        lab.post(StepOnce())
+        s = lab.sync()
+        assert lab.alive and s.iteration == 2
+        assert [n.title for n in s.notices].count("Records not saved") == 1
+        assert not folder.exists()
 
 
 _ANY_COMMAND = st.sampled_from([Start(), Pause(), StepOnce(), StepOnce(), StepOnce(), Reset(), SetGains(lam=12.0),
