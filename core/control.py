@@ -253,7 +253,7 @@ class HybridLaw:
     def compute(self, kin: Kinematics, LtL: Array, Lte: Array, z_offset_m: float,
                 z_step_limit_m: float, iteration: int, noise_var: float,
                 z_known_m: float | None = None, misfit_var: float = 0.0,
-                z_response_Lte: Array | None = None) -> ControlOutput:
+                z_response_Lte: Array | None = None, xy_coarse_m: Array | None = None) -> ControlOutput:
         """``z_offset_m``: the target of eq. 28, e_G / L_G or the focus-peak step.
 
         ``z_known_m``: the stage z minus the focus estimate, where that is sure (the focus-peak
@@ -263,6 +263,11 @@ class HybridLaw:
         z_known times L^T of the image's measured change per metre of stage z where given
         (``z_response_Lte``, :attr:`core.features.PhotometricFeature.z_response_Lte`), else
         L_I's vz column's prediction (g5 - H[5, z] r_z, r_z = -z_known in the twist's z).
+
+        ``xy_coarse_m``: a coarse registration's (x, y) offset (view-centred twist axes, m),
+        given while the shift is beyond what the linearised L_I can read under heavy blur. It
+        then drives x, y (nu = -lam offset) and the rotations are held, their estimate being
+        coupled to the misread shift; z stays G's.
         """
         gn, ax = self.gains, self._axes
         H, g = kin.normal_equations(LtL, Lte)
@@ -276,6 +281,9 @@ class HybridLaw:
         nu, driven = np.zeros(6), np.ones(6, bool)  # z is G's (eq. 28), always driven
         driven[ax] = observable_axes(H5, noise_var, rotation_gate(gn.gate(), noise_var, misfit_var)[ax], H_inv)
         nu[ax] = gated_rate(H5, g5, gn.lam, gn.mu_at(iteration), driven[ax])
+        if xy_coarse_m is not None:
+            remaining[:2] = xy_coarse_m
+            nu[:2] = -gn.lam * np.asarray(xy_coarse_m, float)
         q_dot = kin.saturated_stage_rates(nu, self.max_rate)
         q_dot[2] += self.z_rate(z_offset_m, z_step_limit_m)
         remaining[2] = z_offset_m if np.isfinite(z_offset_m) else 0.0

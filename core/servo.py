@@ -283,6 +283,15 @@ L_I then models the change of each pixel's blur (:func:`core.features.defocus_in
 HANDOVER_SIGMA_PX = (1.0, 4.0)
 """(hand over below, take back above): G's blur estimate between which a tilted target's z
 passes from G to intensity and back."""
+COARSE_MIN_BLUR_PX = 32.0
+"""Reference blur (px) from which the coarse registration may drive x, y (:meth:`ServoRunner._coarse_offset`):
+four times its 8 px resolution."""
+COARSE_MIN_GAIN = 0.15
+"""How much better (in normalised cross-correlation) the coarse registration's offset must match
+than the law's own estimate to override it. At the first iteration: 0.934 against -0.576 from
+(0, -0.94, 1.44) mm (the law's 21 µm for a 940 µm y offset), 0.966 against 0.305 from the
+paper-6dof start, and 0.923 against 0.828 at a target whose start view is 5 µm inside the
+die's edge, where the blurred edge misleads the correlation (its peak was 600 µm off in y)."""
 Z_RESPONSE_STEP_DITHERS = 4.0
 MIN_Z_RESPONSE_STEP_M = 12.8e-6
 """The z response (:meth:`ServoRunner._z_step_frames`) is measured this many focus
@@ -403,6 +412,7 @@ class ServoRunner:
             self.photometric.set_z_response(None if frames is None else (frames[0] - frames[1]) / np.float32(2.0 * step))
             self.focus_peak.scale_slope_per_m = 0.0 if frames is None else self._scale_slope(frames, step)
         self._remaining, self._remaining_std = [], []
+        self._coarse_done = False
         self.converged = False
         self.refining_since = None  # the new law and focus-peak fit start unrefined
 
@@ -594,6 +604,10 @@ class ServoRunner:
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
                                    self.photometric.z_response_Lte)
+            coarse = self._coarse_offset(image, out.remaining[:2])
+            if coarse is not None:
+                out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
+                                       self.photometric.z_response_Lte, coarse)
         else:
             out = self.law.compute(kin, LtL, Lte, k, noise_var, misfit_var)
         if focus_z and self._aligned(np.mean(self._remaining[-3:] + [out.remaining], axis=0),
@@ -633,6 +647,29 @@ class ServoRunner:
         if self.iteration >= cfg.max_iterations:
             self._stop(f"max iterations ({cfg.max_iterations}) reached without convergence: {self._unfinished()}")
         return rec
+
+    def _coarse_offset(self, image: NDArray[np.uint8], law_xy_m: Array) -> Array | None:
+        """The coarse registration's (x, y) offset (m) where it should drive x, y, else None.
+
+        Under heavy blur the linearised L_I reads a large shift poorly: from (0, -0.94, 1.44)
+        mm its estimate of the 940 µm y offset was 21 µm, and the 5-axis solve drove x at 5
+        mm/s until the die left the view. While the reference is blurred by at least
+        :data:`COARSE_MIN_BLUR_PX` (defocus-aware hybrid only), the shift found by normalised
+        cross-correlation drives x, y instead where it is more than half the blur (the linear
+        law's reach) from the law's own estimate ``law_xy_m`` and correlates better there by
+        :data:`COARSE_MIN_GAIN`. Once it is within half the blur of no offset, the law drives
+        x, y for the rest of the approach."""
+        p = self.photometric
+        if self._coarse_done or not self.config.defocus_aware or p.blur_px < COARSE_MIN_BLUR_PX:
+            return None
+        offset, score, law_score = p.coarse_registration(image, (float(law_xy_m[0]), float(law_xy_m[1])))
+        reach_m = 0.5 * p.blur_px * p.intrinsics.depth_m / p.intrinsics.px
+        if np.hypot(*offset) <= reach_m:
+            self._coarse_done = True
+            return None
+        if np.hypot(*(offset - law_xy_m)) <= reach_m or score - law_score < COARSE_MIN_GAIN:
+            return None
+        return offset
 
     def _unfinished(self) -> str:
         """What an unconverged trial still lacked, from observables only: the axes the stop test

@@ -344,6 +344,21 @@ def test_hybrid_law_takes_out_a_measured_z_response_instead_of_the_model_s():
     assert np.max(np.abs(model.remaining[ax] - r5[ax]) / np.abs(r5[ax])) > 1e-2
 
 
+def test_hybrid_law_drives_x_y_from_a_coarse_offset_and_keeps_the_rest():
+    """Given a coarse registration's (x, y) offset, the twist's x, y are -lam times it, its
+    rotations and the stage's z rate are the law's own, and the offset is the reported estimate."""
+    kin, LtL, Lte = _law_inputs(5)
+    law = HybridLaw(Gains(gate_translation_m=math.inf, gate_rotation_rad=math.inf), MAX_RATE)
+    offset = np.array([3e-6, -2e-6])  # small: no saturation
+    own = law.compute(kin, LtL, Lte, 1e-6, 1e-3, 0, 1.0)
+    told = law.compute(kin, LtL, Lte, 1e-6, 1e-3, 0, 1.0, xy_coarse_m=offset)
+    np.testing.assert_array_equal(told.remaining[:2], offset)
+    nu_own = np.linalg.solve(kin.T_f, kin.A @ (own.q_dot - law.z_rate(1e-6, 1e-3) * np.eye(6)[2]))
+    nu_told = np.linalg.solve(kin.T_f, kin.A @ (told.q_dot - law.z_rate(1e-6, 1e-3) * np.eye(6)[2]))
+    np.testing.assert_allclose(nu_told[:2], -law.gains.lam * offset, rtol=1e-9)
+    np.testing.assert_allclose(nu_told[2:], nu_own[2:], rtol=1e-9, atol=1e-18)
+
+
 def test_laws_report_the_axes_they_drove():
     """``driven`` is the observability gate's verdict (eq. 5 runs on those axes only); the
     hybrid's z is G's and always driven."""

@@ -382,6 +382,19 @@ def test_scale_slope_of_G_matches_a_finite_difference_of_noiseless_renders():
     assert runner.focus_peak.scale_slope_per_m == pytest.approx(truth, rel=0.4)
 
 
+def test_coarse_registration_drives_a_shift_the_blurred_law_misreads():
+    """From (0, -940, 1440) µm (a pure translation, 188 px of y shift under ~80 px of blur) the
+    law's linear estimate of y was 21 µm and it drove x at 5 mm/s until the die left the view.
+    The coarse registration drives y instead, hands over, and the trial converges."""
+    runner = ServoRunner(TrialConfig(start_offset=(0.0, -940e-6, 1440e-6, 0.0, 0.0, 0.0), max_iterations=150))
+    first = runner.step()
+    assert abs(first.v[1]) > 4e-3 and abs(first.v[0]) < 1e-3  # y near the 5 mm/s limit; x was driven at it
+    list(runner.run())
+    assert runner._coarse_done and runner.converged, runner.stop_reason
+    err = runner.summary()["final_error"]
+    assert abs(err["y_um"]) < 0.2 and abs(err["z_um"]) < 0.2, err
+
+
 def test_no_z_response_where_the_stage_cannot_step_about_the_target(small_runner):
     """At z = 3 mm, the stage's upper limit, there is no room above the target to measure the
     response: the law falls back on L_I's vz column."""
