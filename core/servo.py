@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
 from core.features import (MAX_DITHER_SCALE, DefocusPlane, FocusPeak, FocusSide, GradientEnergyFeature,
-                           InteractionMode, Intrinsics, PhotometricFeature, gradient_energy)
+                           InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import invert, rotvec_from_rotation
 from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.sample import Die, procedural_die
@@ -435,9 +435,9 @@ class ServoRunner:
         """s = d ln G / dz from the image scale alone (1/m, :class:`core.features.FocusPeak`):
         (G+ - G-) / ((G+ + G-) step) over the frames ``step_m`` above and below the in-focus
         desired pose. The defocus blurs both alike (eq. 15 is symmetric) and cancels from the
-        ratio. At the defaults -0.0157/mm (std 0.0035, seeds 0-7), against -0.0175/mm from
-        noiseless renders 1 µm apart and -2/Z = -0.02/mm."""
-        G_up, G_down = (gradient_energy(f, self.gradient.border) for f in frames)
+        ratio. G is taken as the focus-peak fit takes it (:meth:`GradientEnergyFeature.energy`):
+        light compensation rescales it by the view's mean grey, which the scale moves too."""
+        G_up, G_down = (self.gradient.energy(f) for f in frames)
         return float((G_up - G_down) / ((G_up + G_down) * step_m)) if G_up + G_down > 0 else 0.0
 
     def _mean_frame(self, pose: Array) -> NDArray[np.float32]:

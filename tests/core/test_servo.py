@@ -12,7 +12,6 @@ import pytest
 
 from core.cli import UsageError, write_records
 from core.control import Gains
-from core.features import gradient_energy
 from core.scenarios import offsets_from_um_deg, scenario_config
 from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig, use_second_core
 from core.stage import AXES, UnreachablePose
@@ -368,17 +367,17 @@ def test_a_target_3_mm_off_the_pivot_is_not_shaken_by_the_focus_dither():
 def test_scale_slope_of_G_matches_a_finite_difference_of_noiseless_renders():
     """s = d ln G / dz (the image scale's share, FocusPeak's tilt of the G peak), measured at
     teaching from noisy frames 12.8 µm above and below focus, against a 1 µm central
-    difference of G over noiseless, unquantised renders; both near -2/Z."""
+    difference of G over noiseless, unquantised renders. G is light-compensated, as the fit
+    takes it: the scale also moves the view's mean grey, so s is about -1.4/Z, not -2/Z."""
     runner = ServoRunner(TrialConfig(seed=0))
     m = runner.microscope
     q = np.asarray(runner.desired_pose, float)
-    G = []
-    for dz in (1e-6, -1e-6):
-        albedo = m.defocused_albedo(m.die_in_camera(q + dz * np.eye(6)[2]))
-        G.append(gradient_energy(albedo, runner.gradient.border))
+    grey = m._electrons_per_albedo() * m.config.sensor.grey_per_e
+    G = [runner.gradient.energy(grey * m.defocused_albedo(m.die_in_camera(q + dz * np.eye(6)[2])))
+         for dz in (1e-6, -1e-6)]
     truth = (G[0] - G[1]) / (2e-6 * 0.5 * (G[0] + G[1]))
     Z = m.config.optics.projection_distance_m
-    assert -2.5 / Z < truth < -1.5 / Z
+    assert -1.6 / Z < truth < -1.2 / Z
     assert runner.focus_peak.scale_slope_per_m == pytest.approx(truth, rel=0.4)
 
 
