@@ -358,6 +358,7 @@ class ServoRunner:
         self.focus_side = FocusSide(initial=1.0 if self.stage.pose()[2] >= 0 else -1.0)
         self._z_std = 0.0
         self._z_peak: float | None = None
+        self._xy_coarse = False
         self._smoothing_px, self._settled = float(config.initial_smoothing_px), 0
         self.trajectory: list[Array] = []
 
@@ -482,6 +483,12 @@ class ServoRunner:
             return "intensity"
         return "focus peak" if self._z_peak is not None else "G"
 
+    @property
+    def xy_source(self) -> str:
+        """What drove x, y in the last iteration: "coarse registration" (the hybrid's
+        cross-correlation under heavy blur, :meth:`_coarse_offset`) or "intensity" (eq. 5)."""
+        return "coarse registration" if self._xy_coarse else "intensity"
+
     def _focus_drives_z(self, sigma_px: float) -> bool:
         """Whether G drives z this iteration (eq. 28) or, near a tilted target, intensity does;
         updates the hand-over from G's blur estimate ``sigma_px`` (with hysteresis)."""
@@ -579,6 +586,7 @@ class ServoRunner:
                             self.stage.geometry.pose_rate_jacobian(q), self._view_centre)
         noise_var = self._noise_variance(cv2.mean(image)[0])
         misfit_var = misfit_variance(ete, e.size, LtL, Lte)
+        self._xy_coarse = False
         if hybrid and not focus_z:
             peak_fit.result()  # started before it was known whether G drives z
             self._z_peak = None
@@ -605,6 +613,7 @@ class ServoRunner:
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
                                    self.photometric.z_response_Lte)
             coarse = self._coarse_offset(image, out.remaining[:2])
+            self._xy_coarse = coarse is not None
             if coarse is not None:
                 out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
                                        self.photometric.z_response_Lte, coarse)

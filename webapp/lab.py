@@ -258,6 +258,8 @@ class LabSnapshot:
     """Iteration at which the trial's low-gain refinement phase began (None before)."""
     z_source: str = ""
     """What drove z in the last iteration (:attr:`core.servo.ServoRunner.z_source`)."""
+    xy_source: str = ""
+    """What drove x, y in the last iteration (:attr:`core.servo.ServoRunner.xy_source`)."""
     residual_ratio: float | None = None
     """The last e_I^2 over what the sensor noise explains (:attr:`core.servo.ServoRunner.residual_ratio`)."""
 
@@ -762,7 +764,7 @@ class LabState:
             record_times=tuple(self._record_times), live_image=r.last_image,
             desired_image=r.desired_image, error_image=r.error_image(), trajectory_camera=traj,
             loop_rate_hz=self._loop_rate(), z_sweep=self._sweep, notices=tuple(self._notices),
-            busy=self._busy, refining_since=r.refining_since, z_source=r.z_source,
+            busy=self._busy, refining_since=r.refining_since, z_source=r.z_source, xy_source=r.xy_source,
             residual_ratio=r.residual_ratio,
         )
 

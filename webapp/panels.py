@@ -582,7 +582,8 @@ class LabPanels:
                          f"rx {e[3]:.3f} ry {e[4]:.3f} rz {e[5]:.3f} °")
             residual = "" if snap.residual_ratio is None else f" ({snap.residual_ratio:.2f}× the noise)"
             lines.append(f"e_I/px {r.eI_per_pixel:.4g}{residual} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
-                         f" · z from {escape(snap.z_source)}")
+                         f" · z from {escape(snap.z_source)}"
+                         + (" · x, y from coarse registration" if snap.xy_source == "coarse registration" else ""))
         if snap.light_schedule:
             lines.append("light steps: " + ", ".join(f"{lv:g} at {it}" for it, lv in snap.light_schedule))
         return ("<div style='font-size:0.82rem;line-height:1.35;padding:0 0.75rem 0.5rem'>"

@@ -388,8 +388,10 @@ def test_coarse_registration_drives_a_shift_the_blurred_law_misreads():
     runner = ServoRunner(TrialConfig(start_offset=(0.0, -940e-6, 1440e-6, 0.0, 0.0, 0.0), max_iterations=150))
     first = runner.step()
     assert abs(first.v[1]) > 4e-3 and abs(first.v[0]) < 1e-3  # y near the 5 mm/s limit; x was driven at it
+    assert runner.xy_source == "coarse registration"
     list(runner.run())
     assert runner._coarse_done and runner.converged, runner.stop_reason
+    assert runner.xy_source == "intensity"
     err = runner.summary()["final_error"]
     assert abs(err["y_um"]) < 0.2 and abs(err["z_um"]) < 0.2, err
 
