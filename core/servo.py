@@ -646,7 +646,7 @@ class ServoRunner:
         try:
             self.stage.move_to(setpoint)
         except UnreachablePose as exc:
-            self._stop(f"stage refused the move: {exc}")
+            self._stop(f"stage refused the move: {exc}{self._refusal_context()}")
             return rec
         self._setpoint = setpoint
         if not self.microscope.die_covers_view(self.stage.pose()):
@@ -691,10 +691,35 @@ class ServoRunner:
             est = ", ".join(f"{AXES[i]} {value / POSE_UNITS[i]:.3g}{' µm' if i < 3 else '°'}" for i, value in self._unsettled)
             parts.append(f"not settled on {', '.join(AXES[i] for i, _ in self._unsettled)} (estimated remaining {est})")
         if self.records and self.gradient.G_desired > 0:
-            ratio = self.records[-1].G_per_pixel / self.gradient.G_desired
-            pct = f"{100 * ratio:.0f}" if ratio >= 0.1 else f"{100 * ratio:.2g}"
-            parts.append(f"G at {pct} % of G*" + (": the die is still out of focus" if ratio < 0.5 else ""))
+            parts.append(self._G_status())
         return "; ".join(parts) or "the stop test's window was not yet full"
+
+    def _G_status(self) -> str:
+        """The last G against G* (eq. 18), saying so when the die is out of focus."""
+        ratio = self.records[-1].G_per_pixel / self.gradient.G_desired
+        pct = f"{100 * ratio:.0f}" if ratio >= 0.1 else f"{100 * ratio:.2g}"
+        return f"G at {pct} % of G*" + (": the die is still out of focus" if ratio < 0.5 else "")
+
+    def _refusal_context(self) -> str:
+        """After a refused stage move, how the trial got there, from observables: where z went
+        since the start (or the last light change) while G fell, and G against G*."""
+        if len(self.records) < 10 or self.gradient.G_desired <= 0:
+            return ""
+        start = len(self.records) - 1
+        while start > 0 and self.records[start - 1].light_level == self.records[-1].light_level:
+            start -= 1
+        run = self.records[start:]
+        if len(run) < 10:
+            return f" ({self._G_status()})"
+        moved = (run[-1].pose[2] - run[0].pose[2]) / UM
+        tenth = max(len(run) // 10, 1)
+        before = float(np.mean([r.G_per_pixel for r in run[:tenth]]))
+        after = float(np.mean([r.G_per_pixel for r in run[-tenth:]]))
+        trend = ""
+        if abs(moved) >= self.config.stop.drift_min_um / 2 and before > 0 and after < 0.9 * before:
+            trend = (f"over {len(run)} iterations z moved {abs(moved):.0f} µm {'up' if moved > 0 else 'down'} "
+                     f"while G fell by {100 * (1 - after / before):.0f} %: the law drove the die away from focus; ")
+        return f" ({trend}{self._G_status()})"
 
     def _command_base(self, q: Array) -> Array:
         """Where the next setpoint starts: the last unrounded setpoint while the stage sits on its

@@ -115,8 +115,13 @@ def test_intensity_only_fails_from_heavy_blur():
     for _ in runner.run():
         pass
     assert runner.done and not runner.converged and runner.z_source == "intensity"
-    assert runner.stop_reason and not runner.stop_reason.startswith("converged")
     assert runner.records[0].sigma_px > 100  # it started heavily blurred
+    # It says why: the stage's z limit, reached by driving the die away from focus.
+    r = runner.stop_reason
+    assert r.startswith("stage refused the move: unreachable pose: z = ") and "above upper limit" in r, r
+    moved = (runner.records[-1].pose[2] - runner.records[0].pose[2]) / 1e-6
+    assert f"over {runner.iteration} iterations z moved {moved:.0f} µm up while G fell by " in r, r
+    assert "the law drove the die away from focus" in r and "the die is still out of focus)" in r, r
 
 
 def test_a_drift_out_of_focus_is_a_divergence_with_its_reason():
