@@ -266,8 +266,9 @@ class HybridLaw:
 
         ``xy_coarse_m``: a coarse registration's (x, y) offset (view-centred twist axes, m),
         given while the shift is beyond what the linearised L_I can read under heavy blur. It
-        then drives x, y (nu = -lam offset) and the rotations are held, their estimate being
-        coupled to the misread shift; z stays G's.
+        then drives x, y (nu = -lam offset) and is reported as their remaining error; the
+        rotations keep the 5-axis solve's rates (holding them let a 2 deg rz error carry the
+        view's corner past the die's edge near one) and z stays G's.
         """
         gn, ax = self.gains, self._axes
         H, g = kin.normal_equations(LtL, Lte)

@@ -244,7 +244,8 @@ def _saturated(image: NDArray) -> bool:
 
 
 COARSE_FACTOR = 8
-"""Downsampling of the coarse registration (:func:`coarse_shift_px`): its resolution in px."""
+"""Downsampling of the coarse registration (:meth:`PhotometricFeature.coarse_registration`): its
+resolution in px."""
 
 
 @dataclass(frozen=True)
