@@ -322,6 +322,10 @@ class PhotometricFeature:
         self._z_response: NDArray[np.float32] | None = None
         self._z_response_Lte: tuple[int, NDArray[np.float64]] | None = None
         self._coarse_reference: tuple[int, NDArray[np.float32]] | None = None
+        self._wobble_source: NDArray[np.float32] | None = None
+        self._wobble_m = 0.0
+        self._wobble: tuple | None = None
+        """(reference version, B, L^T B, B^T B, L^T A, B^T A): see :meth:`_wobble_terms`."""
         self.set_blur(0.0)
 
     def set_z_response(self, response: NDArray | None) -> None:
@@ -479,6 +483,60 @@ class PhotometricFeature:
         # An offset +x of the die shows as current(u) = reference(u - x / pixel): du = -x / cell.
         match = coarse_match(current, self._coarse_reference[1], (-candidate_m[0] / cell_m, -candidate_m[1] / cell_m))
         return np.array([-match.du * cell_m, -match.dv * cell_m]), match.score, match.candidate_score
+
+    def set_wobble_source(self, frames_mean: NDArray | None, m_px_per_m: float = 0.0) -> None:
+        """Frames of the (level, in-focus) reference scene for the focus-wobble term (our
+        addition, :meth:`wobble_normal_equations`) and m of eq. 15, or None. Like
+        :meth:`set_defocus_plane`'s, they are grabbed apart from I*, so that I*'s own noise does
+        not enter the Laplacian."""
+        self._wobble_source = None if frames_mean is None else np.asarray(frames_mean, np.float32)
+        self._wobble_m = float(m_px_per_m)
+        self._wobble = None
+
+    def _wobble_terms(self) -> tuple | None:
+        """(B, L^T B, B^T B, L^T A, B^T A) for the reference as it is (sharp, desired mode), else
+        None. A = m^2 Laplacian(I) (:func:`defocus_laplacian`) and B = A dZ/dt (N x 6), the
+        defocus term of L_I (:func:`defocus_interaction`) per metre of a level die's offset."""
+        if (self._wobble_source is None or self.mode != "desired" or self.blur_px != 0.0
+                or self.defocus_plane is not None):
+            return None
+        if self._wobble is None or self._wobble[0] != self.reference_version:
+            k = self.intrinsics
+            level = DefocusPlane((0.0, 0.0, 1.0), k.depth_m, k.depth_m, self._wobble_m)
+            _, rates = plane_depth_rates(level, k, self.border, self._wobble_source.shape)
+            A = defocus_laplacian(self._wobble_source, self._wobble_m, self.border)
+            B = (A[:, None] * rates).astype(np.float32)
+            L = np.asarray(self.L_desired, np.float64)
+            B64 = B.astype(np.float64)
+            self._wobble = (self.reference_version, B, L.T @ B64, gram(B), L.T @ A, B64.T @ A)
+        return self._wobble[1:]
+
+    def wobble_Lte(self, e: NDArray[np.float32]) -> NDArray[np.float64] | None:
+        """B^T e for the focus-wobble term (:meth:`wobble_normal_equations`), or None where the
+        reference is blurred, smoothed or tilted (or no source frames were given)."""
+        terms = self._wobble_terms()
+        return None if terms is None else (e @ terms[0]).astype(np.float64)
+
+    def wobble_normal_equations(self, LtL: NDArray, Lte: NDArray, Bte: NDArray,
+                                offset_m: float) -> tuple[NDArray, NDArray]:
+        """L^T L and L^T e of L = L_I + offset B, the level die ``offset_m`` from focus (m, along
+        the optical axis; eqs. 13-15's blur, beyond the paper).
+
+        At focus a tilt changes the blur only at second order, and at a far perspective centre
+        the image barely shows it (keystone ~ tilt x h / Z). But offset from focus by the
+        dither, a tilt theta blurs one side of the view and sharpens the other: the blur
+        variance m^2 (offset + theta x)^2 has the cross term 2 m^2 offset theta x, first order
+        in theta and flipping with the dither, which B carries. On renders at Z = 0.6 m and
+        ±3.2 µm, the least-squares tilt from L_I alone was 0.003-0.055° for a true 0.02°, and
+        with B 0.020-0.021° (ry within 0.0014° of 0).
+
+        The offset's own blur, (offset^2 / 2) A by the heat equation, is taken out of e: B^T
+        of it flips with the dither too, and left in it rocked rx by ±0.005° in step with the
+        dither (paper-6dof seeds 0-29: median |rx| 0.0052° against 0.0012° without B)."""
+        _, cross, BtB, LtA, BtA = self._wobble_terms()
+        d = offset_m
+        LtL = LtL + d * (cross + cross.T) + d**2 * BtB
+        return LtL, Lte + d * Bte - 0.5 * d**2 * (LtA + d * BtA)
 
     def interaction_matrix(self, image: NDArray | None = None) -> NDArray[np.float32]:
         """L_I (N x 6) for the configured mode; ``image`` is needed for current / mean."""

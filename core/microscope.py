@@ -96,9 +96,7 @@ class Illuminator(Protocol):
 
 
 NOISE_BANK_SIZE = 1 << 23
-UNEVEN_BLUR_TOLERANCE_GREY = 0.25
-"""A tilted die is blurred per pixel unless that changes no pixel by more than this (grey
-levels): half the 8-bit rounding step, a tenth of the sensor noise at mid grey."""
+_ONE_TAP = np.ones(1, np.float32)
 
 
 MIP_MIN_SIGMA_PX = 4 * DOWNSAMPLED_MIN_SIGMA_PX
@@ -138,9 +136,6 @@ class SimulatedMicroscope:
         self._texture = self._prefiltered_texture(die, o)
         self._texels_per_px = o.pixel_m / die.texel_m
         self._mips = self._mip_levels(self._texture, self._texels_per_px, o.background_albedo)
-        lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
-        self._max_laplacian = float(np.max(np.abs(lap))) * self._texels_per_px**2
-        """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
         px, py = die.pitch_m
         rows, cols = die.shape
         # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
@@ -257,14 +252,13 @@ class SimulatedMicroscope:
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())
-        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2) or self._uneven_blur_grey(lo, hi) < UNEVEN_BLUR_TOLERANCE_GREY:
+        if hi < 0.7 and hi > lo:
+            # Below 0.7 px per pixel, always: over 300k pixels a blur gradient far below one
+            # grey level still tells the tilt (a dithered focus sees it, FocusPeak).
+            return self._small_blur(T_cD, (s_grid.reshape(13, 17) ** 2).astype(np.float32))
+        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
             return self.scene_blurs(T_cD, [0.5 * (lo + hi)])[0]
         var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
-        if hi < 0.7:
-            # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
-            sharp = self.sharp_albedo(T_cD, 1)
-            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[1:-1, 1:-1]
-            return cv2.add(sharp[1:-1, 1:-1], cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
         var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
         stack = self.scene_blurs(T_cD, levels)
@@ -326,14 +320,17 @@ class SimulatedMicroscope:
         return cv2.warpAffine(coarse, np.array([[1 / f, 0.0, c], [0.0, 1 / f, c]]), (self.width, self.height),
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
-    def _uneven_blur_grey(self, lo: float, hi: float) -> float:
-        """Bound on the grey-level change that blurring per pixel (sigma from ``lo`` to ``hi``)
-        makes over one mean blur: below 0.7 px, I * f = I + (v / 2) Laplacian(I), so a pixel
-        moves by at most (hi^2 - lo^2) / 4 x max|Laplacian| in albedo, times the full scale."""
-        if hi >= 0.7:
-            return math.inf
-        full_scale = self._electrons_per_albedo() * self.config.sensor.grey_per_e
-        return 0.25 * (hi**2 - lo**2) * self._max_laplacian * full_scale
+    def _small_blur(self, T_cD: NDArray[np.float64], var_grid: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The view blurred per pixel by variance v < 0.49 px^2 (from the 13 x 17 grid): the
+        3-tap kernel (a, 1 - 2a, a), a = v / 2, of :func:`core.defocus.gaussian_blur` in x and y,
+        I + a (Dxx + Dyy) I + a^2 Dxx Dyy I with a per pixel, so a uniform v gives that blur."""
+        sharp = self.sharp_albedo(T_cD, 1)
+        d2 = np.array([1.0, -2.0, 1.0], np.float32)
+        dxx = cv2.sepFilter2D(sharp, cv2.CV_32F, d2, _ONE_TAP)[1:-1, 1:-1]
+        dyy = cv2.sepFilter2D(sharp, cv2.CV_32F, _ONE_TAP, d2)[1:-1, 1:-1]
+        dxxyy = cv2.sepFilter2D(sharp, cv2.CV_32F, d2, d2)[1:-1, 1:-1]
+        a = self._pixel_map(0.5 * var_grid)
+        return sharp[1:-1, 1:-1] + a * (dxx + dyy) + a * a * dxxyy
 
     def _electrons_per_albedo(self) -> float:
         """Signal electrons of albedo 1 at the current light level."""

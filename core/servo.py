@@ -412,6 +412,8 @@ class ServoRunner:
             frames = self._z_step_frames(step)
             self.photometric.set_z_response(None if frames is None else (frames[0] - frames[1]) / np.float32(2.0 * step))
             self.focus_peak.scale_slope_per_m = 0.0 if frames is None else self._scale_slope(frames, step)
+            if self.config.defocus_aware:
+                self.photometric.set_wobble_source(self._mean_frame(self.desired_pose), self.gradient.m)
         self._remaining, self._remaining_std = [], []
         self._coarse_done = False
         self.converged = False
@@ -568,14 +570,14 @@ class ServoRunner:
         # the (approach-only) case where G's sigma makes set_blur rebuild the reference.
         photometric = _FEATURE_WORKER.submit(self._photometric_terms, image)
         meas = self.gradient.measure(image, side)
-        e, LtL, Lte = photometric.result()
+        e, LtL, Lte, Bte = photometric.result()
         focus_z = hybrid and self._focus_drives_z(meas.sigma_px)
         if cfg.method == "hybrid" and cfg.defocus_aware:
             version = self.photometric.reference_version
             # Near a tilted target G's sigma is not the image's blur: compare with I* itself.
             self.photometric.set_blur(meas.sigma_px if focus_z else 0.0, self._smoothing_px)
             if self.photometric.reference_version != version:
-                e, LtL, Lte = self._photometric_terms(image)
+                e, LtL, Lte, Bte = self._photometric_terms(image)
         ete = float(e @ e)
         eI = ete / e.size
         t2 = time.perf_counter()
@@ -610,6 +612,9 @@ class ServoRunner:
                     # is; the dither keeps sampling both sides until the fit can place the peak.
                     z_offset -= dither
                     z_limit = max(z_limit, 2 * self.gains.lam_z * self.gains.dt_s * self.focus_peak.dither_m)
+            if z_known is not None and Bte is not None:
+                # Dithered off focus by a known offset, the view's blur shows the tilt.
+                LtL, Lte = self.photometric.wobble_normal_equations(LtL, Lte, Bte, -z_known)
             out = self.law.compute(kin, LtL, Lte, z_offset, z_limit, k, noise_var, z_known, misfit_var,
                                    self.photometric.z_response_Lte)
             coarse = self._coarse_offset(image, out.remaining[:2])
@@ -692,6 +697,10 @@ class ServoRunner:
             parts.append(f"not settled on {', '.join(AXES[i] for i, _ in self._unsettled)} (estimated remaining {est})")
         if self.records and self.gradient.G_desired > 0:
             parts.append(self._G_status())
+        ratio = self.residual_ratio
+        if ratio is not None and ratio > self.config.stop.residual_ratio:
+            parts.append(f"the intensity error is {ratio:.1f}x what the sensor noise explains: the image does "
+                         "not match I*")
         return "; ".join(parts) or "the stop test's window was not yet full"
 
     def _G_status(self) -> str:
@@ -731,10 +740,15 @@ class ServoRunner:
             return sp
         return q
 
-    def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array]:
-        """e_I (eq. 6) and the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``."""
+    def _photometric_terms(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array, Array, Array | None]:
+        """e_I (eq. 6), the LM law's normal equations L^T L, L^T e (eq. 5) for ``image``, and the
+        focus-wobble term's B^T e where it applies (hybrid, level target, sharp reference)."""
         e = self.photometric.error(image)
-        return (e, *self.photometric.normal_equations(image, e))
+        # Only with light compensation: B^T of a gain's (k - 1) I* in e flips with the dither
+        # too, and rocked the tilt so that z never settled (a raw step to light 0.95).
+        use = isinstance(self.law, HybridLaw) and self.config.light_compensation
+        Bte = self.photometric.wobble_Lte(e) if use else None
+        return (e, *self.photometric.normal_equations(image, e), Bte)
 
     @staticmethod
     def _aligned(remaining: Array, unresolved: NDArray[np.bool_], tilt_rad: float = ALIGNED_ROTATION_RAD) -> bool:
