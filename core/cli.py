@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mu", type=_nonneg, default=None, help="LM damping of eq. 5")
     t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
+    t.add_argument("--focus-wobble", action="store_true",
+                   help="hybrid: read the tilt from the blur of the focus dither (beyond the paper; ~2 ms an iteration)")
     t.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=None, metavar="PX_PER_MM",
                    help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field")
     t.add_argument("--projection-distance", type=finite_number(0.0, strict=True), default=None, metavar="MM",
@@ -150,6 +152,8 @@ def trial_config(args: argparse.Namespace):
         overrides["interaction"] = args.interaction
     if args.no_light_compensation:
         overrides["light_compensation"] = False
+    if args.focus_wobble:
+        overrides["focus_wobble"] = True
     if args.defocus_gain is not None:
         overrides["defocus_px_per_m"] = args.defocus_gain * 1e3
     if args.projection_distance is not None:

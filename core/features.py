@@ -325,7 +325,7 @@ class PhotometricFeature:
         self._wobble_source: NDArray[np.float32] | None = None
         self._wobble_m = 0.0
         self._wobble: tuple | None = None
-        """(reference version, B, L^T B, B^T B, L^T A, B^T A): see :meth:`_wobble_terms`."""
+        """(B^T, L^T B, B^T B, L^T A, B^T A): see :meth:`_wobble_terms`."""
         self.set_blur(0.0)
 
     def set_z_response(self, response: NDArray | None) -> None:
@@ -492,15 +492,17 @@ class PhotometricFeature:
         self._wobble_source = None if frames_mean is None else np.asarray(frames_mean, np.float32)
         self._wobble_m = float(m_px_per_m)
         self._wobble = None
+        if self.blur_px == 0.0:
+            self._wobble_terms()  # now, at teaching, not as a ~0.1 s pause mid-trial
 
     def _wobble_terms(self) -> tuple | None:
-        """(B, L^T B, B^T B, L^T A, B^T A) for the reference as it is (sharp, desired mode), else
+        """(B^T, L^T B, B^T B, L^T A, B^T A) for the reference as it is (sharp, desired mode), else
         None. A = m^2 Laplacian(I) (:func:`defocus_laplacian`) and B = A dZ/dt (N x 6), the
         defocus term of L_I (:func:`defocus_interaction`) per metre of a level die's offset."""
         if (self._wobble_source is None or self.mode != "desired" or self.blur_px != 0.0
                 or self.defocus_plane is not None):
             return None
-        if self._wobble is None or self._wobble[0] != self.reference_version:
+        if self._wobble is None:  # at blur 0 the reference is always I* itself: built once
             k = self.intrinsics
             level = DefocusPlane((0.0, 0.0, 1.0), k.depth_m, k.depth_m, self._wobble_m)
             _, rates = plane_depth_rates(level, k, self.border, self._wobble_source.shape)
@@ -508,14 +510,15 @@ class PhotometricFeature:
             B = (A[:, None] * rates).astype(np.float32)
             L = np.asarray(self.L_desired, np.float64)
             B64 = B.astype(np.float64)
-            self._wobble = (self.reference_version, B, L.T @ B64, gram(B), L.T @ A, B64.T @ A)
-        return self._wobble[1:]
+            # B transposed: B^T e as six contiguous dot products, half the time of e @ B.
+            self._wobble = (np.ascontiguousarray(B.T), L.T @ B64, gram(B), L.T @ A, B64.T @ A)
+        return self._wobble
 
     def wobble_Lte(self, e: NDArray[np.float32]) -> NDArray[np.float64] | None:
         """B^T e for the focus-wobble term (:meth:`wobble_normal_equations`), or None where the
         reference is blurred, smoothed or tilted (or no source frames were given)."""
         terms = self._wobble_terms()
-        return None if terms is None else (e @ terms[0]).astype(np.float64)
+        return None if terms is None else (terms[0] @ e).astype(np.float64)
 
     def wobble_normal_equations(self, LtL: NDArray, Lte: NDArray, Bte: NDArray,
                                 offset_m: float) -> tuple[NDArray, NDArray]:

@@ -42,6 +42,12 @@ class Optics:
     focus_offset_m: float = 0.0
     """Focal plane height above the die's top face at stage home (metres, along z_F)."""
     sigma_optics_px: float = 0.6
+    per_pixel_small_blur: bool = False
+    """Blur every pixel by its own variance below 0.7 px whenever the blur varies, however
+    slightly (:meth:`SimulatedMicroscope._small_blur`), instead of one mean blur where that
+    changes no pixel by more than :data:`UNEVEN_BLUR_TOLERANCE_GREY`: slower (~0.5 ms a frame
+    alone, ~2 ms within the servo's two threads), but over 300k pixels a sub-grey blur
+    gradient still tells a tilt, which the focus wobble reads (``TrialConfig.focus_wobble``)."""
     background_albedo: float = 0.12
     """Reflectance of what surrounds the die (the anodised top plate)."""
 
@@ -96,7 +102,10 @@ class Illuminator(Protocol):
 
 
 NOISE_BANK_SIZE = 1 << 23
-_ONE_TAP = np.ones(1, np.float32)
+_SECOND_DIFFERENCE = np.array([1.0, -2.0, 1.0], np.float32)
+UNEVEN_BLUR_TOLERANCE_GREY = 0.25
+"""A tilted die is blurred per pixel unless that changes no pixel by more than this (grey
+levels): half the 8-bit rounding step, a tenth of the sensor noise at mid grey."""
 
 
 MIP_MIN_SIGMA_PX = 4 * DOWNSAMPLED_MIN_SIGMA_PX
@@ -136,6 +145,9 @@ class SimulatedMicroscope:
         self._texture = self._prefiltered_texture(die, o)
         self._texels_per_px = o.pixel_m / die.texel_m
         self._mips = self._mip_levels(self._texture, self._texels_per_px, o.background_albedo)
+        lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
+        self._max_laplacian = float(np.max(np.abs(lap))) * self._texels_per_px**2
+        """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
         px, py = die.pitch_m
         rows, cols = die.shape
         # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
@@ -252,13 +264,16 @@ class SimulatedMicroscope:
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())
-        if hi < 0.7 and hi > lo:
-            # Below 0.7 px per pixel, always: over 300k pixels a blur gradient far below one
-            # grey level still tells the tilt (a dithered focus sees it, FocusPeak).
+        if self.config.optics.per_pixel_small_blur and lo < hi < 0.7:
             return self._small_blur(T_cD, (s_grid.reshape(13, 17) ** 2).astype(np.float32))
-        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2):
+        if hi**2 - lo**2 < 1e-3 * max(1.0, hi**2) or self._uneven_blur_grey(lo, hi) < UNEVEN_BLUR_TOLERANCE_GREY:
             return self.scene_blurs(T_cD, [0.5 * (lo + hi)])[0]
         var_grid = s_grid.reshape(13, 17).astype(np.float32) ** 2
+        if hi < 0.7:
+            # Small blur is linear in the variance v: I * f = I + (v / 2) Laplacian(I) + O(v^2).
+            sharp = self.sharp_albedo(T_cD, 1)
+            lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[1:-1, 1:-1]
+            return cv2.add(sharp[1:-1, 1:-1], cv2.multiply(self._pixel_map(0.5 * var_grid), lap))
         var_map = self._pixel_map(var_grid)
         levels = self._sigma_levels(lo, hi)
         stack = self.scene_blurs(T_cD, levels)
@@ -325,12 +340,25 @@ class SimulatedMicroscope:
         3-tap kernel (a, 1 - 2a, a), a = v / 2, of :func:`core.defocus.gaussian_blur` in x and y,
         I + a (Dxx + Dyy) I + a^2 Dxx Dyy I with a per pixel, so a uniform v gives that blur."""
         sharp = self.sharp_albedo(T_cD, 1)
-        d2 = np.array([1.0, -2.0, 1.0], np.float32)
-        dxx = cv2.sepFilter2D(sharp, cv2.CV_32F, d2, _ONE_TAP)[1:-1, 1:-1]
-        dyy = cv2.sepFilter2D(sharp, cv2.CV_32F, _ONE_TAP, d2)[1:-1, 1:-1]
-        dxxyy = cv2.sepFilter2D(sharp, cv2.CV_32F, d2, d2)[1:-1, 1:-1]
-        a = self._pixel_map(0.5 * var_grid)
-        return sharp[1:-1, 1:-1] + a * (dxx + dyy) + a * a * dxxyy
+        inner = (slice(1, -1), slice(1, -1))
+        lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[inner]  # Dxx + Dyy
+        dxxyy = cv2.sepFilter2D(sharp, cv2.CV_32F, _SECOND_DIFFERENCE, _SECOND_DIFFERENCE)[inner]
+        out = self._pixel_map(0.5 * var_grid)  # a, then in place: sharp + a (lap + a dxxyy)
+        a = out.copy()
+        out *= dxxyy
+        out += lap
+        out *= a
+        out += sharp[inner]
+        return out
+
+    def _uneven_blur_grey(self, lo: float, hi: float) -> float:
+        """Bound on the grey-level change that blurring per pixel (sigma from ``lo`` to ``hi``)
+        makes over one mean blur: below 0.7 px, I * f = I + (v / 2) Laplacian(I), so a pixel
+        moves by at most (hi^2 - lo^2) / 4 x max|Laplacian| in albedo, times the full scale."""
+        if hi >= 0.7:
+            return math.inf
+        full_scale = self._electrons_per_albedo() * self.config.sensor.grey_per_e
+        return 0.25 * (hi**2 - lo**2) * self._max_laplacian * full_scale
 
     def _electrons_per_albedo(self) -> float:
         """Signal electrons of albedo 1 at the current light level."""

@@ -151,6 +151,11 @@ class TrialConfig:
     light_compensation: bool = True
     defocus_aware: bool = True
     """Hybrid only: compare with the desired image blurred to the estimated sigma (eq. 13)."""
+    focus_wobble: bool = False
+    """Hybrid only: read the tilt from the blur the focus dither makes (beyond the paper,
+    :meth:`core.features.PhotometricFeature.wobble_normal_equations`), with the microscope
+    blurring every pixel by its own variance (``Optics.per_pixel_small_blur``). Off by
+    default: it costs ~2 ms an iteration (the render and B^T e)."""
     initial_smoothing_px: float = 64.0
     """Hybrid with ``defocus_aware``: extra blur of both images at the start, halved as the
     alignment settles (coarse-to-fine), so a sharp start far off still converges."""
@@ -238,7 +243,7 @@ class IterationRecord:
 def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
     die = die if die is not None else procedural_die()
     optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px,
-                     defocus_px_per_m=config.defocus_px_per_m)
+                     defocus_px_per_m=config.defocus_px_per_m, per_pixel_small_blur=config.focus_wobble)
     if config.projection_distance_m is not None:
         optics = replace(optics, projection_distance_m=config.projection_distance_m)
     mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
@@ -412,7 +417,7 @@ class ServoRunner:
             frames = self._z_step_frames(step)
             self.photometric.set_z_response(None if frames is None else (frames[0] - frames[1]) / np.float32(2.0 * step))
             self.focus_peak.scale_slope_per_m = 0.0 if frames is None else self._scale_slope(frames, step)
-            if self.config.defocus_aware:
+            if self.config.defocus_aware and self.config.focus_wobble:
                 self.photometric.set_wobble_source(self._mean_frame(self.desired_pose), self.gradient.m)
         self._remaining, self._remaining_std = [], []
         self._coarse_done = False
@@ -746,7 +751,7 @@ class ServoRunner:
         e = self.photometric.error(image)
         # Only with light compensation: B^T of a gain's (k - 1) I* in e flips with the dither
         # too, and rocked the tilt so that z never settled (a raw step to light 0.95).
-        use = isinstance(self.law, HybridLaw) and self.config.light_compensation
+        use = isinstance(self.law, HybridLaw) and self.config.focus_wobble and self.config.light_compensation
         Bte = self.photometric.wobble_Lte(e) if use else None
         return (e, *self.photometric.normal_equations(image, e), Bte)
 

@@ -256,3 +256,12 @@ def test_bench_json_keys():
         assert r["step_ms"] > r["total_ms"]  # a whole step also moves the simulated stage
         assert r["refine_total_ms"] is None and r["iterations"] == 9 and r["repeat"] == 2
         assert r["cpu_steal_pct"] is None or 0.0 <= r["cpu_steal_pct"] <= 100.0
+
+
+def test_trial_switches_map_onto_the_trial_config():
+    from core.cli import build_parser, trial_config
+
+    args = build_parser().parse_args(["trial", "--scenario", "paper-compare", "--focus-wobble", "--no-light-compensation"])
+    cfg = trial_config(args)
+    assert cfg.focus_wobble and not cfg.light_compensation and cfg.scenario == "paper-compare"
+    assert not trial_config(build_parser().parse_args(["trial"])).focus_wobble

@@ -203,41 +203,81 @@ def test_a_texture_off_the_power_of_two_pitch_is_blurred_at_full_resolution(flat
 
 
 def _per_pixel_small_blur(m, q):
-    """The per-pixel small-blur render written out: the 3-tap kernel (a, 1 - 2a, a) in x and y
-    with a = v/2 per pixel (v from the 13 x 17 sigma grid), on the scene one pixel beyond the view."""
+    """The per-pixel small-blur render (I + v/2 Laplacian I, v from the 13 x 17 sigma grid),
+    the Laplacian taken on the scene one pixel beyond the view."""
     import cv2
 
+    T = m.die_in_camera(q)
+    sharp = m.sharp_albedo(T, 1)
+    var_grid = (m.defocus_sigma(T, m._grid).reshape(13, 17) ** 2).astype(np.float32)
+    lap = cv2.Laplacian(sharp, cv2.CV_32F, ksize=1)[1:-1, 1:-1]
+    return sharp[1:-1, 1:-1] + m._pixel_map(0.5 * var_grid) * lap
+
+
+@pytest.mark.parametrize("z_um, rx_deg", [(3.2, 0.003), (3.2, 0.01), (1.0, 0.02), (-3.2, 0.005), (3.2, 0.03)])
+def test_a_barely_tilted_die_is_blurred_uniformly_within_the_tolerance(textured, z_um, rx_deg):
+    """Where the uneven part of the blur changes no pixel by more than 0.25 grey, one mean blur
+    is used; the bound holds against the per-pixel render."""
+    from core.microscope import UNEVEN_BLUR_TOLERANCE_GREY
+
+    q = _pose(z=z_um * 1e-6, rx=np.deg2rad(rx_deg))
+    T = textured.die_in_camera(q)
+    s = textured.defocus_sigma(T, textured._grid)
+    bound = textured._uneven_blur_grey(float(s.min()), float(s.max()))
+    diff = np.abs(textured.defocused_albedo(T) - _per_pixel_small_blur(textured, q)).max() * GREY_AT_UNIT_ALBEDO
+    if bound < UNEVEN_BLUR_TOLERANCE_GREY:
+        assert diff <= bound + 1e-3
+    else:
+        assert diff < 1e-4  # the per-pixel path itself
+
+
+def test_a_tilted_die_near_focus_is_blurred_per_pixel(textured):
+    q = _pose(z=3.2e-6, rx=np.deg2rad(0.1))
+    T = textured.die_in_camera(q)
+    s = textured.defocus_sigma(T, textured._grid)
+    assert textured._uneven_blur_grey(float(s.min()), float(s.max())) > 0.25
+    np.testing.assert_allclose(textured.defocused_albedo(T), _per_pixel_small_blur(textured, q), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def exact_small_blur():
+    """As ``textured``, blurring every pixel by its own variance below 0.7 px."""
+    return build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, focus_wobble=True))
+
+
+def _three_tap_per_pixel(m, q):
+    """The per-pixel small blur written out: the 3-tap kernel (a, 1 - 2a, a) in x and y with
+    a = v/2 per pixel (v from the 13 x 17 sigma grid), on the scene one pixel beyond the view."""
     T = m.die_in_camera(q)
     sharp = m.sharp_albedo(T, 1).astype(np.float64)
     a = m._pixel_map(0.5 * (m.defocus_sigma(T, m._grid).reshape(13, 17) ** 2).astype(np.float32)).astype(np.float64)
     h, w = a.shape
     out = np.zeros((h, w))
-    for di, ki in ((-1, a), (0, 1 - 2 * a), (1, a)):  # y taps
-        for dj, kj in ((-1, a), (0, 1 - 2 * a), (1, a)):  # x taps
+    for di, ki in ((-1, a), (0, 1 - 2 * a), (1, a)):
+        for dj, kj in ((-1, a), (0, 1 - 2 * a), (1, a)):
             out += ki * kj * sharp[1 + di : 1 + di + h, 1 + dj : 1 + dj + w]
     return out
 
 
-@pytest.mark.parametrize("z_um, rx_deg", [(3.2, 0.003), (3.2, 0.01), (1.0, 0.02), (-3.2, 0.005), (3.2, 0.1)])
-def test_a_tilted_die_near_focus_is_blurred_per_pixel(textured, z_um, rx_deg):
-    """However slight the tilt, below 0.7 px each pixel gets its own blur: over 300k pixels a
-    blur gradient far below one grey level still tells the tilt (FocusPeak's dither sees it)."""
+@pytest.mark.parametrize("z_um, rx_deg", [(3.2, 0.003), (1.0, 0.02), (-3.2, 0.005), (3.2, 0.1)])
+def test_per_pixel_small_blur_blurs_every_pixel_however_slight_the_tilt(exact_small_blur, z_um, rx_deg):
+    """With ``Optics.per_pixel_small_blur`` a barely tilted die near focus gets each pixel's
+    own blur (where the default would use one mean blur below 0.25 grey of difference)."""
     q = _pose(z=z_um * 1e-6, rx=np.deg2rad(rx_deg))
-    np.testing.assert_allclose(textured.defocused_albedo(textured.die_in_camera(q)),
-                               _per_pixel_small_blur(textured, q), atol=2e-6)
+    np.testing.assert_allclose(exact_small_blur.defocused_albedo(exact_small_blur.die_in_camera(q)),
+                               _three_tap_per_pixel(exact_small_blur, q), atol=2e-6)
 
 
-def test_the_per_pixel_small_blur_meets_the_uniform_one_for_a_level_die(textured):
-    """A level die is blurred by the uniform 3-tap kernel; the per-pixel path at that
-    variance everywhere gives the same image, so nothing jumps as a tilt goes to zero."""
+def test_per_pixel_small_blur_meets_the_uniform_blur_for_a_level_die(exact_small_blur, textured):
+    """At one variance everywhere the per-pixel path is the uniform 3-tap blur, so nothing
+    jumps as a tilt goes to zero; a level die renders as without the option."""
     q = _pose(z=3.2e-6)
-    T = textured.die_in_camera(q)
-    s = textured.defocus_sigma(T, textured._grid)
+    T = exact_small_blur.die_in_camera(q)
+    s = exact_small_blur.defocus_sigma(T, exact_small_blur._grid)
     assert s.max() == s.min() < 0.7
-    uniform = textured.defocused_albedo(T)
-    per_pixel = textured._small_blur(T, np.full((13, 17), s[0] ** 2, np.float32))
-    np.testing.assert_allclose(per_pixel, uniform, atol=2e-6)
-    np.testing.assert_allclose(uniform, _per_pixel_small_blur(textured, q), atol=2e-6)
+    uniform = exact_small_blur.defocused_albedo(T)
+    np.testing.assert_allclose(exact_small_blur._small_blur(T, np.full((13, 17), s[0] ** 2, np.float32)), uniform, atol=2e-6)
+    np.testing.assert_array_equal(uniform, textured.defocused_albedo(textured.die_in_camera(q)))
 
 
 def test_tilted_die_image_is_sharp_on_the_tilt_axis_only(textured):

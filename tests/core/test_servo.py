@@ -237,17 +237,16 @@ def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
     _assert_within_paper_ivb(_converged_run(cfg).summary()["final_error"])
 
 
-@pytest.mark.parametrize("m_px_per_m", [3e3])
+@pytest.mark.parametrize("m_px_per_m", [3e3, 10e3])
 def test_a_convergence_with_held_axes_says_which(m_px_per_m):
-    """At a 0.6 m perspective centre with a deep depth of field (3 px/mm: the dither, capped at
-    19 µm, blurs by 0.06 px) the image does not resolve rx: the held axis counts as done, and
-    the reason names it. (At 10 px/mm the biased mean of a held rx estimate kept the trial
-    hovering until iteration 177, seed 0, and seed 1 to the iteration limit; there the focus
-    wobble now resolves the tilt.)"""
+    """At a 0.6 m perspective centre the image does not resolve the tilt (without the focus
+    wobble): the held axes count as done, and the reason names them. (At 10 px/mm the biased
+    mean of the held rx estimate kept the trial hovering until iteration 177, seed 0, and seed
+    1 to the iteration limit.)"""
     cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=m_px_per_m, projection_distance_m=0.6),
                   max_iterations=150)
     runner = _converged_run(cfg)
-    assert runner.stop_reason.endswith("; rx not resolved by the image (held, not driven)")
+    assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
     assert runner.iteration < 100
 
 
@@ -677,13 +676,10 @@ def test_a_biased_fixed_point_is_not_called_converged(compensated):
     list(runner.run())
     if compensated:
         assert runner.converged and 0.8 < runner.residual_ratio < 1.1
-    else:  # it stalls on the misfit, or (the darker G read as defocus) never settles z
-        assert not runner.converged, runner.stop_reason
-        if runner.stop_reason.startswith("stalled: the steps settled"):
-            ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
-            assert f"{ratio:.1f}x what the sensor noise explains" in runner.stop_reason and ratio > 1.25
-        else:
-            assert runner.stop_reason.startswith("max iterations (400) reached without convergence: not settled")
+    else:
+        assert not runner.converged and runner.stop_reason.startswith("stalled: the steps settled")
+        ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
+        assert f"{ratio:.1f}x what the sensor noise explains" in runner.stop_reason and ratio > 1.25
 
 
 # ----------------------------------------------------------------------------------------
@@ -693,7 +689,7 @@ def test_a_biased_fixed_point_is_not_called_converged(compensated):
 @pytest.fixture(scope="module")
 def far_runner():
     """A runner at a 0.6 m perspective centre, where the image scale barely shows a tilt."""
-    return ServoRunner(TrialConfig(projection_distance_m=0.6, seed=3))
+    return ServoRunner(TrialConfig(projection_distance_m=0.6, seed=3, focus_wobble=True))
 
 
 @pytest.mark.parametrize("dz_um, rx_deg", [(3.2, 0.02), (-3.2, 0.02), (3.2, -0.05), (-3.2, -0.05)])
@@ -718,9 +714,11 @@ def test_the_focus_wobble_term_reads_a_tilt_the_image_scale_does_not(far_runner,
 
 @pytest.mark.parametrize("m_px_per_m", [40e3, 10e3])
 def test_paper_6dof_resolves_the_tilt_at_a_far_perspective_centre(m_px_per_m):
-    """At 0.6 m the image scale alone left rx at the start's 0.1 deg (the law held it); with
-    the focus wobble the trial converges within a fifth of the paper's tilt bounds."""
-    runner = ServoRunner(scenario_config("paper-6dof", projection_distance_m=0.6, defocus_px_per_m=m_px_per_m))
+    """At 0.6 m the image scale alone leaves rx at the start's 0.1 deg (the law holds it; the
+    test above); with the focus wobble the trial converges within a fifth of the paper's tilt
+    bounds."""
+    runner = ServoRunner(scenario_config("paper-6dof", projection_distance_m=0.6, defocus_px_per_m=m_px_per_m,
+                                         focus_wobble=True))
     list(runner.run())
     assert runner.converged, runner.stop_reason
     err = runner.summary()["final_error"]
