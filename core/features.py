@@ -531,11 +531,12 @@ class PhotometricFeature:
         variance m^2 (offset + theta x)^2 has the cross term 2 m^2 offset theta x, first order
         in theta and flipping with the dither, which B carries. On renders at Z = 0.6 m and
         ±3.2 µm, the least-squares tilt from L_I alone was 0.003-0.055° for a true 0.02°, and
-        with B 0.020-0.021° (ry within 0.0014° of 0).
+        with B 0.020-0.023° (ry within 0.0014° of 0).
 
-        The offset's own blur, (offset^2 / 2) A by the heat equation, is taken out of e: B^T
-        of it flips with the dither too, and left in it rocked rx by ±0.005° in step with the
-        dither (paper-6dof seeds 0-29: median |rx| 0.0052° against 0.0012° without B)."""
+        The offset's own blur, (offset^2 / 2) A by the heat equation, is taken out of e, since
+        B^T of it flips with the dither too. (With the renderer's uniform-blur shortcut still
+        on, rx had rocked by ±0.005° in step with the dither: paper-6dof seeds 0-29, median
+        |rx| 0.0052° against 0.0012° without B; ``Optics.per_pixel_small_blur`` ended that.)"""
         _, cross, BtB, LtA, BtA = self._wobble_terms()
         d = offset_m
         LtL = LtL + d * (cross + cross.T) + d**2 * BtB

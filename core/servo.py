@@ -309,6 +309,13 @@ ALIGNED_ROTATION_RAD = 0.01 * DEG
 ry, see :meth:`ServoRunner.aligned_tilt_rad`) within ALIGNED_ROTATION_RAD."""
 
 
+def _z_and_G_trend(window: list[IterationRecord]) -> tuple[float, float, float]:
+    """(how far stage z moved over ``window`` in µm, mean G of its first tenth, of its last)."""
+    tenth = max(len(window) // 10, 1)
+    G = np.array([r.G_per_pixel for r in window])
+    return (window[-1].pose[2] - window[0].pose[2]) / UM, float(G[:tenth].mean()), float(G[-tenth:].mean())
+
+
 class ServoRunner:
     """Runs one trial; ``step()`` performs one iteration and returns its record."""
 
@@ -725,10 +732,7 @@ class ServoRunner:
         run = self.records[start:]
         if len(run) < 10:
             return f" ({self._G_status()})"
-        moved = (run[-1].pose[2] - run[0].pose[2]) / UM
-        tenth = max(len(run) // 10, 1)
-        before = float(np.mean([r.G_per_pixel for r in run[:tenth]]))
-        after = float(np.mean([r.G_per_pixel for r in run[-tenth:]]))
+        moved, before, after = _z_and_G_trend(run)
         trend = ""
         if abs(moved) >= self.config.stop.drift_min_um / 2 and before > 0 and after < 0.9 * before:
             trend = (f"over {len(run)} iterations z moved {abs(moved):.0f} µm {'up' if moved > 0 else 'down'} "
@@ -895,14 +899,10 @@ class ServoRunner:
         if len(self.records) < n or self.records[-n].light_level != self.records[-1].light_level:
             return ""
         window = self.records[-n:]
-        z = np.array([r.pose[2] for r in window]) / UM
-        steps = np.diff(z)
-        moved = z[-1] - z[0]
+        steps = np.diff([r.pose[2] for r in window])
+        moved, before, after = _z_and_G_trend(window)
         if abs(moved) <= rule.drift_min_um or np.any(steps * np.sign(moved) < 0):
             return ""
-        tenth = max(n // 10, 1)
-        G = np.array([r.G_per_pixel for r in window])
-        before, after = float(G[:tenth].mean()), float(G[-tenth:].mean())
         if not (before > 0 and after < (1.0 - rule.drift_G_drop) * before):
             return ""
         return (f"the die is drifting out of focus: over {n} iterations z moved {abs(moved):.0f} µm "
