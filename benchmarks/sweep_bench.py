@@ -21,14 +21,14 @@ from pathlib import Path
 
 
 def _warm() -> bool:
-    from core.sample import procedural_die
+    from core.hardware.sample import procedural_die
 
     procedural_die()
     return True
 
 
 def measure(workers: int, trials: int, max_iterations: int, seed: int = 0) -> dict:
-    from core.sweep import default_boxes, local_cluster, make_specs, run_sweep
+    from core.studies.sweep import default_boxes, local_cluster, make_specs, run_sweep
 
     boxes = [b for b in default_boxes() if b.name == "paper"]
     specs = make_specs((trials + 1) // 2, boxes, seed=seed, max_iterations=max_iterations)[:trials]

@@ -10,7 +10,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from core.servo import IterationRecord, TrialConfig
+from core.servo.loop import IterationRecord, TrialConfig
 
 
 class TrialJournal:

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
-from core.sample import Die, DieSpec
+from core.hardware.microscope import (
+    MicroscopeConfig,
+    Optics,
+    Sensor,
+    SimulatedMicroscope,
+)
+from core.hardware.sample import Die, DieSpec
 
 SMALL_W, SMALL_H = 320, 240
 

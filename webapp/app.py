@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import viser
-
 from threadpoolctl import threadpool_limits
+
 from webapp.lab import LabSettings, LabSnapshot, LabState, SetDesiredPose
 from webapp.panels import LabPanels, PanelLayout, notify
 from webapp.scene import LabScene, SceneStyle

@@ -26,12 +26,12 @@ from typing import Callable, Literal, Union
 import numpy as np
 from numpy.typing import NDArray
 
-from core.control import Gains
+from core.hardware.sample import Die
+from core.hardware.stage import AXES, UnreachablePose
 from core.records import TrialJournal
-from core.sample import Die
-from core.scenarios import SCENARIOS, scenario_config, z_sweep
-from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig
-from core.stage import AXES, UnreachablePose
+from core.servo.control import Gains
+from core.servo.loop import IterationRecord, ServoRunner, StopRule, TrialConfig
+from core.studies.scenarios import SCENARIOS, scenario_config, z_sweep
 
 Method = Literal["hybrid", "intensity"]
 METHODS: tuple[str, ...] = ("hybrid", "intensity")
@@ -201,9 +201,9 @@ class LabStatics:
     """What never changes while the lab runs: the stage model and the microscope's geometry."""
 
     geometry: object
-    """core.stage.HexapodGeometry (frozen, read-only arrays)."""
+    """core.hardware.stage.HexapodGeometry (frozen, read-only arrays)."""
     limits: object
-    """core.stage.StageLimits."""
+    """core.hardware.stage.StageLimits."""
     T_Fc: NDArray[np.float64]
     """Camera pose in the stage base frame F."""
     T_PD: NDArray[np.float64]
@@ -727,7 +727,6 @@ class LabState:
         self._desired_origin = origin
 
     def _random_start(self) -> None:
-        r = self._runner
         half = np.asarray(self.settings.random_start.half_widths, float)
         desired = np.asarray(self._config.desired, float)
         for _ in range(self.settings.random_start.attempts):

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import math
 import sys
-from html import escape
 import time
 import traceback
 from dataclasses import dataclass
+from html import escape
 from typing import Any, Callable, Literal
 
 import cv2
@@ -21,14 +21,36 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from core.control import Gains
-from core.scenarios import SCENARIOS
-from core.servo import POSE_UNITS
-from webapp.lab import (LIGHT_RANGE, METHODS, NOISE_RANGE, SPEED_RANGE, ChoosePreset, ClearLightSteps, Command,
-                        LabSnapshot, LabState, LightStepNow, Pause, RandomStart, Reset, ScheduleLightStep,
-                        SetDesiredAxis, SetGains, SetLight, SetLightCompensation, SetMethod, SetNoise, SetSpeed,
-                        Start, StepOnce,
-                        axis_label, records_csv)
+from core.servo.control import Gains
+from core.servo.loop import POSE_UNITS
+from core.studies.scenarios import SCENARIOS
+from webapp.lab import (
+    LIGHT_RANGE,
+    METHODS,
+    NOISE_RANGE,
+    SPEED_RANGE,
+    ChoosePreset,
+    ClearLightSteps,
+    Command,
+    LabSnapshot,
+    LabState,
+    LightStepNow,
+    Pause,
+    RandomStart,
+    Reset,
+    ScheduleLightStep,
+    SetDesiredAxis,
+    SetGains,
+    SetLight,
+    SetLightCompensation,
+    SetMethod,
+    SetNoise,
+    SetSpeed,
+    Start,
+    StepOnce,
+    axis_label,
+    records_csv,
+)
 
 Level = Literal["info", "warning", "error"]
 _COLOURS: dict[str, Any] = {"info": "blue", "warning": "yellow", "error": "red"}

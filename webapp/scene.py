@@ -17,7 +17,7 @@ import viser.transforms as vtf
 from numpy.typing import NDArray
 
 from core.geometry import pose_from_platform_transform
-from core.sample import die_mesh
+from core.hardware.sample import die_mesh
 from webapp.lab import LabStatics
 
 Array = NDArray[np.float64]

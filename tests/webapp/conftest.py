@@ -3,10 +3,9 @@ from __future__ import annotations
 import pytest
 import viser
 
+from tests.webapp.gui_driver import GuiDriver
 from webapp.app import AppSettings, build_app
 from webapp.lab import LabSettings
-
-from tests.webapp.gui_driver import GuiDriver
 
 
 def start_app(**lab_settings) -> tuple[viser.ViserServer, object]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.servo import POSE_UNITS
+from core.servo.loop import POSE_UNITS
 from tests.webapp.conftest import start_app
 from webapp.lab import Pause, SetDesiredPose
 
@@ -45,7 +45,8 @@ if _WHY is not None:
         pytest.fail(f"browser tests cannot run under CI: {_WHY}", pytrace=False)
     pytest.skip(_WHY, allow_module_level=True)
 
-from playwright.sync_api import Error as PlaywrightError, Page, sync_playwright  # noqa: E402
+from playwright.sync_api import Error as PlaywrightError  # noqa: E402
+from playwright.sync_api import Page, sync_playwright
 
 
 @pytest.fixture(scope="module")

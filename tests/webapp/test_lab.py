@@ -14,12 +14,32 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.scenarios import SCENARIOS
-from core.servo import IterationRecord
-from core.stage import HexapodGeometry, StageLimits
-from webapp.lab import (ChoosePreset, ClearLightSteps, LabSettings, LabState, LightStepNow, Pause, RandomStart,
-                        Reset, ScheduleLightStep, SetDesiredAxis, SetDesiredPose, SetGains, SetLight, SetMethod,
-                        SetLightCompensation, SetNoise, SetSpeed, Start, StepOnce, pose_in_reach, records_csv)
+from core.hardware.stage import HexapodGeometry, StageLimits
+from core.servo.loop import IterationRecord
+from core.studies.scenarios import SCENARIOS
+from webapp.lab import (
+    ChoosePreset,
+    ClearLightSteps,
+    LabSettings,
+    LabState,
+    LightStepNow,
+    Pause,
+    RandomStart,
+    Reset,
+    ScheduleLightStep,
+    SetDesiredAxis,
+    SetDesiredPose,
+    SetGains,
+    SetLight,
+    SetLightCompensation,
+    SetMethod,
+    SetNoise,
+    SetSpeed,
+    Start,
+    StepOnce,
+    pose_in_reach,
+    records_csv,
+)
 
 FAST = LabSettings(scenario="paper-compare", iterations_per_s=None, compute_z_sweep=False)
 

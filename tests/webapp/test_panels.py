@@ -10,10 +10,24 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.servo import POSE_UNITS
-from webapp.lab import LIGHT_RANGE, NOISE_RANGE, ClearLightSteps, SetDesiredPose, records_csv
-from webapp.panels import (GAIN_RANGES, LOG_ERROR_FLOOR, POSE_RANGES, SPEED, LabPanels, checked_number, error_rgb,
-                           images_png)
+from core.servo.loop import POSE_UNITS
+from webapp.lab import (
+    LIGHT_RANGE,
+    NOISE_RANGE,
+    ClearLightSteps,
+    SetDesiredPose,
+    records_csv,
+)
+from webapp.panels import (
+    GAIN_RANGES,
+    LOG_ERROR_FLOOR,
+    POSE_RANGES,
+    SPEED,
+    LabPanels,
+    checked_number,
+    error_rgb,
+    images_png,
+)
 
 HYPO = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 WILD = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([math.nan, math.inf, -math.inf,
@@ -377,7 +391,7 @@ def test_scene_follows_the_stage(app, gui, panels):
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6))
 def test_gizmo_pose_round_trip(fractions):
-    from core.stage import HexapodGeometry, StageLimits
+    from core.hardware.stage import HexapodGeometry, StageLimits
     from webapp.scene import die_transform, stage_pose_from_die
 
     class Statics:  # what die_transform / stage_pose_from_die read

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 class Served:
     def __init__(self, *args: str):
-        self.proc = subprocess.Popen([sys.executable, "-m", "core.cli", "serve", "--port", "0", *args], cwd=ROOT,
+        self.proc = subprocess.Popen([sys.executable, "-m", "hvslab", "serve", "--port", "0", *args], cwd=ROOT,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.out: list[str] = []
@@ -105,19 +105,19 @@ def test_serve_on_all_interfaces_warns(served):
 
 def test_a_records_path_that_is_a_file_is_a_usage_error(tmp_path):
     (tmp_path / "f").write_text("x")
-    r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--records", str(tmp_path / "f")], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--records", str(tmp_path / "f")], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a directory" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux /proc, where nothing can be created")
 def test_a_records_folder_that_cannot_be_written_is_a_usage_error():
-    r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--records", "/proc/hvslab-records"], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--records", "/proc/hvslab-records"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot write there" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_bad_port_is_a_usage_error():
-    r = subprocess.run([sys.executable, "-m", "core.cli", "serve", "--port", "70000"], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--port", "70000"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "port" in r.stderr

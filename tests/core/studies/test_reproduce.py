@@ -1,4 +1,4 @@
-"""Tests for core.reproduce: ``reproduce --quick`` runs in CI and the paper's claims hold on its outputs.
+"""Tests for core.studies.reproduce: ``reproduce --quick`` runs in CI and the paper's claims hold on its outputs.
 
 The claims are checked from what the run wrote (results.json, the per-iteration CSVs, the Fig. 3
 CSV), recomputed here rather than read from the module's own verdicts.
@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from scipy.signal import find_peaks
 
-from core import reproduce as R
-from core.sample import procedural_die
-from core.scenarios import z_sweep
-from core.servo import IterationRecord, TrialConfig, build_microscope
+from core.hardware.sample import procedural_die
+from core.servo.loop import IterationRecord, TrialConfig, build_microscope
+from core.studies import reproduce as R
+from hvslab.studies import add_reproduce_parser, cmd_reproduce
+from core.studies.scenarios import z_sweep
 
 CI_BUDGET_S = 120.0
 TRIALS = ("paper-6dof", "compare-intensity", "compare-hybrid", "light-hybrid", "heavy-blur-intensity",
@@ -188,9 +189,9 @@ def test_plan_uses_the_papers_starts():
 
 def test_add_parser_wires_reproduce():
     parser = argparse.ArgumentParser()
-    R.add_parser(parser.add_subparsers(dest="command"))
+    add_reproduce_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["reproduce", "--out", "x", "--seed", "7", "--quick"])
-    assert args.func is R.cmd_reproduce and args.out == Path("x") and args.seed == 7 and args.quick
+    assert args.func is cmd_reproduce and args.out == Path("x") and args.seed == 7 and args.quick
     with pytest.raises(SystemExit):
         parser.parse_args(["reproduce", "--seed", "-1"])
 

@@ -1,4 +1,4 @@
-"""Tests for core.sample: the die texture, its coordinate mapping, external images and mesh."""
+"""Tests for core.hardware.sample: the die texture, its coordinate mapping, external images and mesh."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.sample import (
+from core.hardware.sample import (
     ALBEDO_MAX,
     ALBEDO_MIN,
     Die,

@@ -1,10 +1,10 @@
-"""Tests for core.bench's CPU-steal reading (the timing itself is a benchmark, not a test)."""
+"""Tests for core.studies.bench's CPU-steal reading (the timing itself is a benchmark, not a test)."""
 
 from __future__ import annotations
 
 import pytest
 
-from core.bench import cpu_times, steal_percent
+from core.studies.bench import cpu_times, steal_percent
 
 
 def _stat(tmp_path, line: str):

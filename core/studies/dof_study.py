@@ -5,7 +5,7 @@
 
 A microscope here is a defocus gain m (eq. 15, blur px per mm of defocus) and a projection
 distance d (mm: eq. 8's depth Z, the perspective centre above the focal plane). For each
-microscope and seed five trials run on the sweep engine (:func:`core.sweep.run_sweep`: every
+microscope and seed five trials run on the sweep engine (:func:`core.studies.sweep.run_sweep`: every
 finished trial saved at once, ``--resume``, Dask workers):
 
 * ``6dof``: the hybrid from the paper-6dof start (Sec. IV-B);
@@ -25,20 +25,12 @@ Beside the parquet file (one row per trial) it writes ``STEM_verdicts.json`` and
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from core.arguments import whole_number
-from core.reproduce import HEAVY_BLUR_START_UM_DEG, PAPER_IVB_ERROR
-from core.scenarios import offsets_from_um_deg, scenario_config
-from core.servo import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
-from core.sweep import TrialSpec, atomic_write_bytes, run_sweep
+from core.studies.reproduce import HEAVY_BLUR_START_UM_DEG, PAPER_IVB_ERROR
+from core.studies.scenarios import offsets_from_um_deg, scenario_config
+from core.studies.sweep import TrialSpec
 
 IVB_BOUNDS = {"err_x_um": 0.2, "err_y_um": 0.2, "err_z_um": 0.2, "err_rx_deg": PAPER_IVB_ERROR["rx_deg"],
               "err_ry_deg": PAPER_IVB_ERROR["ry_deg"], "err_rz_deg": PAPER_IVB_ERROR["rz_deg"]}
@@ -64,28 +56,6 @@ class Microscope:
     @property
     def label(self) -> str:
         return f"m{self.m_px_per_mm:g}-d{self.distance_mm:g}"
-
-
-def parse_microscope(text: str) -> Microscope:
-    """``M:D``: blur px per mm of defocus, projection distance in mm."""
-    try:
-        m, d = (float(v) for v in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100") from None
-    lo, hi = MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3
-    if not (math.isfinite(m) and m > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: the defocus gain must be a number > 0 px/mm")
-    if not (math.isfinite(d) and lo <= d <= hi):
-        raise argparse.ArgumentTypeError(f"{text!r}: the projection distance must be {lo:g}-{hi:g} mm")
-    return Microscope(m, d)
-
-
-def parquet_path(text: str) -> Path:
-    """The study's result file: a .parquet path (checked before any trial runs)."""
-    path = Path(text)
-    if path.suffix.lower() != ".parquet":
-        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .parquet")
-    return path
 
 
 def study_specs(microscopes: list[Microscope], seeds: int = 1, interaction: str = "current",
@@ -204,47 +174,3 @@ def verdict_map(path: Path, rows: list[dict], microscopes: list[Microscope]) -> 
 def companion_paths(out: Path) -> tuple[Path, Path]:
     """(verdicts JSON, map PNG) beside the parquet file."""
     return out.with_name(out.stem + "_verdicts.json"), out.with_name(out.stem + "_map.png")
-
-
-def cmd_dof_study(args: argparse.Namespace) -> int:
-    microscopes = args.microscope or [Microscope(m, d) for m, d in DEFAULT_MICROSCOPES]
-    specs = study_specs(microscopes, args.seeds, args.interaction, args.max_iter)
-    print(f"{len(specs)} trials: {len(microscopes)} microscope(s) x {args.seeds} seed(s) x {len(CASES)}",
-          file=sys.stderr)
-    res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, progress=not args.no_progress)
-    rows = verdicts(res.records)
-    js, png = companion_paths(res.out)
-    atomic_write_bytes(js, (json.dumps({"interaction": args.interaction, "max_iterations": args.max_iter,
-                                         "ivb_bounds": IVB_BOUNDS, "verdicts": rows}, indent=1) + "\n").encode())
-    verdict_map(png, rows, microscopes)
-    print(format_verdicts(rows))
-    print(res.report(js, png))
-    if args.json:
-        print(json.dumps({"verdicts": rows}))
-    return 0
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``dof-study`` to an argparse subparsers object; sets ``func``."""
-    p = subparsers.add_parser(
-        "dof-study", help="which microscopes (depth of field, perspective) reproduce Sec. IV-B and IV-C",
-        description="For each microscope M:D (blur px per mm of defocus : projection distance mm) and seed, "
-                    "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
-                    "and says which of the paper's claims hold.")
-    p.add_argument("--microscope", type=parse_microscope, action="append", metavar="M:D",
-                   help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
-    p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
-    p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
-                   help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
-                        "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
-                        "away from focus at m = 40)")
-    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
-                   help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
-    p.add_argument("--workers", type=whole_number(0), default=None,
-                   help="Dask worker processes (default: CPU count; 0 = serial, no Dask)")
-    p.add_argument("--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)")
-    p.add_argument("--resume", action="store_true", help="skip the trials already done with the same definition")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the verdicts as one JSON line last")
-    p.set_defaults(func=cmd_dof_study)
-    return p

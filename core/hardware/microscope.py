@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.defocus import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
+from core.blur import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
 from core.geometry import homogeneous, invert, platform_transform
-from core.sample import Die
+from core.hardware.sample import Die
 
 
 @dataclass(frozen=True)
@@ -288,7 +288,7 @@ class SimulatedMicroscope:
         """The view of the die at pose ``T_cD`` blurred by each Gaussian sigma (eq. 14, px).
 
         Below :data:`MIP_MIN_SIGMA_PX` the scene is warped :func:`blur_margin_px` beyond the
-        view's edge at full resolution, blurred (:func:`core.defocus.gaussian_blurs`) and
+        view's edge at full resolution, blurred (:func:`core.blur.gaussian_blurs`) and
         cropped. From there on it is warped on a grid a quarter of the blur's downsampling
         factor f fine, from the texture's mip level of that pitch, area-downsampled to f,
         blurred there and upsampled onto the view: ten times cheaper at 2 mm of defocus, and
@@ -337,7 +337,7 @@ class SimulatedMicroscope:
 
     def _small_blur(self, T_cD: NDArray[np.float64], var_grid: NDArray[np.float32]) -> NDArray[np.float32]:
         """The view blurred per pixel by variance v < 0.49 px^2 (from the 13 x 17 grid): the
-        3-tap kernel (a, 1 - 2a, a), a = v / 2, of :func:`core.defocus.gaussian_blur` in x and y,
+        3-tap kernel (a, 1 - 2a, a), a = v / 2, of :func:`core.blur.gaussian_blur` in x and y,
         I + a (Dxx + Dyy) I + a^2 Dxx Dyy I with a per pixel, so a uniform v gives that blur."""
         sharp = self.sharp_albedo(T_cD, 1)
         inner = (slice(1, -1), slice(1, -1))

@@ -6,7 +6,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-
 DOWNSAMPLED_MIN_SIGMA_PX = 2.5
 """Large blurs run on an image area-downsampled by the power of two f that keeps sigma / f at
 least this: the bilinear upsampling then moves no pixel by more than ~0.5 % of the image's

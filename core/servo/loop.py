@@ -18,13 +18,32 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.control import Gains, HybridLaw, IntensityLaw, Kinematics, misfit_variance
-from core.features import (MAX_DITHER_SCALE, DefocusPlane, FocusPeak, FocusSide, GradientEnergyFeature,
-                           InteractionMode, Intrinsics, PhotometricFeature)
 from core.geometry import invert, rotvec_from_rotation
-from core.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
-from core.sample import Die, procedural_die
-from core.stage import AXES, SimulatedHexapod, UnreachablePose
+from core.hardware.microscope import (
+    MicroscopeConfig,
+    Optics,
+    Sensor,
+    SimulatedMicroscope,
+)
+from core.hardware.sample import Die, procedural_die
+from core.hardware.stage import AXES, SimulatedHexapod, UnreachablePose
+from core.servo.control import (
+    Gains,
+    HybridLaw,
+    IntensityLaw,
+    Kinematics,
+    misfit_variance,
+)
+from core.servo.features import (
+    MAX_DITHER_SCALE,
+    DefocusPlane,
+    FocusPeak,
+    FocusSide,
+    GradientEnergyFeature,
+    InteractionMode,
+    Intrinsics,
+    PhotometricFeature,
+)
 
 Method = Literal["hybrid", "intensity"]
 Array = NDArray[np.float64]
@@ -111,7 +130,7 @@ class StopRule:
     samples too, so z is averaged alike."""
     dither_px: float = 0.128
     """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most 3.2e-5 of the
-    projection distance, see :class:`core.features.FocusPeak`). The wider it is, the surer the
+    projection distance, see :class:`core.servo.features.FocusPeak`). The wider it is, the surer the
     fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but what the hybrid law's
     decoupling leaves of its alternating image scaling needs the refinement phase's lam/8 to
     average out of the tilt: with ``refine_iterations`` = 0 the runner uses at most
@@ -153,7 +172,7 @@ class TrialConfig:
     """Hybrid only: compare with the desired image blurred to the estimated sigma (eq. 13)."""
     focus_wobble: bool = False
     """Hybrid only: read the tilt from the blur the focus dither makes (beyond the paper,
-    :meth:`core.features.PhotometricFeature.wobble_normal_equations`), with the microscope
+    :meth:`core.servo.features.PhotometricFeature.wobble_normal_equations`), with the microscope
     blurring every pixel by its own variance (``Optics.per_pixel_small_blur``). Off by
     default: it costs ~2 ms an iteration (the render and B^T e)."""
     initial_smoothing_px: float = 64.0
@@ -252,7 +271,7 @@ def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMi
 
 
 def uses_defocus_term(config: TrialConfig) -> bool:
-    """Whether the trial's L_I models a tilted target's defocus (:class:`core.features.DefocusPlane`)."""
+    """Whether the trial's L_I models a tilted target's defocus (:class:`core.servo.features.DefocusPlane`)."""
     return config.method == "hybrid" and config.defocus_aware
 
 
@@ -284,7 +303,7 @@ TILTED_TARGET_BLUR_PX = 0.1
 'tilted': only a band of its desired image is in focus, so G peaks wherever the most textured
 band is sharpest, not at the desired z (1 µm off at 0.5°, no convergence at 1°, measured).
 Near such a target the hybrid hands z, and the other axes, to the 6-DoF intensity law, whose
-L_I then models the change of each pixel's blur (:func:`core.features.defocus_interaction`)."""
+L_I then models the change of each pixel's blur (:func:`core.servo.features.defocus_interaction`)."""
 HANDOVER_SIGMA_PX = (1.0, 4.0)
 """(hand over below, take back above): G's blur estimate between which a tilted target's z
 passes from G to intensity and back."""
@@ -447,7 +466,7 @@ class ServoRunner:
         return frames[0], frames[1]
 
     def _scale_slope(self, frames: tuple[NDArray[np.float32], NDArray[np.float32]], step_m: float) -> float:
-        """s = d ln G / dz from the image scale alone (1/m, :class:`core.features.FocusPeak`):
+        """s = d ln G / dz from the image scale alone (1/m, :class:`core.servo.features.FocusPeak`):
         (G+ - G-) / ((G+ + G-) step) over the frames ``step_m`` above and below the in-focus
         desired pose. The defocus blurs both alike (eq. 15 is symmetric) and cancels from the
         ratio. G is taken as the focus-peak fit takes it (:meth:`GradientEnergyFeature.energy`):

@@ -1,4 +1,4 @@
-"""Tests for core.control: the LM law (eq. 5), saturation, axis gating, the eye-to-hand chain (eq. 4)
+"""Tests for core.servo.control: the LM law (eq. 5), saturation, axis gating, the eye-to-hand chain (eq. 4)
 and the hybrid z law (eq. 28)."""
 
 from __future__ import annotations
@@ -10,21 +10,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.control import (
+from core.geometry import rotation_from_angles
+from core.hardware.stage import HexapodGeometry, StageLimits
+from core.servo.control import (
     INTENSITY_AXES,
-    misfit_variance,
-    rotation_gate,
     Gains,
     HybridLaw,
     IntensityLaw,
     Kinematics,
     gated_rate,
     levenberg_marquardt_rate,
+    misfit_variance,
     observable_axes,
+    rotation_gate,
     saturate,
 )
-from core.geometry import rotation_from_angles
-from core.stage import HexapodGeometry, StageLimits
 
 SETTINGS = settings(derandomize=True, deadline=None, max_examples=40)
 MAX_RATE = np.array(StageLimits().max_speed)

@@ -1,4 +1,4 @@
-"""Tests for core.stage: kinematics, Jacobians, limits, quantisation and the simulated stage."""
+"""Tests for core.hardware.stage: kinematics, Jacobians, limits, quantisation and the simulated stage."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from core.geometry import rotation_from_angles
-from core.stage import (
+from core.hardware.stage import (
     AXES,
     HexapodGeometry,
     SimulatedHexapod,

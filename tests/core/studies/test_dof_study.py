@@ -1,4 +1,4 @@
-"""Tests for core.dof_study: microscope parsing, the trial plan, the verdict logic and the CLI.
+"""Tests for core.studies.dof_study: microscope parsing, the trial plan, the verdict logic and the CLI.
 
 The verdict logic is checked on synthetic records (each condition flipped on its own); the one
 end-to-end run is tiny (a 3-iteration cap) and tests the machinery, not the verdicts.
@@ -14,13 +14,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core import dof_study as D
-from core.cli import main
-from core.servo import UM
+from core.servo.loop import UM
+from core.studies import dof_study as D
+from hvslab.studies import parse_microscope
+from hvslab.cli import main
 
 
 def test_parse_microscope_reads_px_per_mm_and_mm():
-    mc = D.parse_microscope("6.5:600")
+    mc = parse_microscope("6.5:600")
     assert (mc.m_px_per_mm, mc.distance_mm, mc.label) == (6.5, 600.0, "m6.5-d600")
 
 
@@ -28,14 +29,14 @@ def test_parse_microscope_reads_px_per_mm_and_mm():
                                   "40:inf"])
 def test_bad_microscopes_are_refused_with_a_reason(text):
     with pytest.raises(argparse.ArgumentTypeError, match=repr(text)):
-        D.parse_microscope(text)
+        parse_microscope(text)
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=20))
 def test_any_text_is_a_microscope_or_an_argument_error(text):
     try:
-        mc = D.parse_microscope(text)
+        mc = parse_microscope(text)
     except argparse.ArgumentTypeError:
         return
     assert mc.m_px_per_mm > 0 and 20 <= mc.distance_mm <= 10_000

@@ -26,22 +26,26 @@ the same seed gives byte-identical numbers.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import sys
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from core.arguments import whole_number
-from core.scenarios import offsets_from_um_deg, scenario_config, z_sweep
-from core.servo import DEG, UM, IterationRecord, ServoRunner, TrialConfig, build_microscope
-from core.stage import AXES
+from core.hardware.stage import AXES
+from core.servo.loop import (
+    DEG,
+    UM,
+    IterationRecord,
+    ServoRunner,
+    TrialConfig,
+    build_microscope,
+)
+from core.studies.scenarios import offsets_from_um_deg, scenario_config, z_sweep
 
 ERROR_KEYS = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
 AXIS_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
@@ -494,7 +498,7 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
     """Run every experiment of Section IV, write the figures, report.md and results.json."""
     from tqdm import tqdm
 
-    from core.sample import procedural_die
+    from core.hardware.sample import procedural_die
 
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a whole number >= 0, not {seed!r}")
@@ -558,41 +562,3 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
 FIGURES = ("fig3_gradient_vs_z.png", "fig4_hybrid_6dof.png", "fig5_error_images.png",
            "fig6_intensity_velocities.png", "fig7_hybrid_velocities.png", "fig8_light_change_velocities.png",
            "figS1_heavy_blur.png")
-
-
-# -- command line ---------------------------------------------------------------------------
-
-
-def cmd_reproduce(args: argparse.Namespace) -> int:
-    t0 = time.perf_counter()
-    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress)
-    for c in results["claims"]:
-        print(f"[{'ok' if c['holds'] else 'FAIL'}] {c['where']}: {c['claim']} -- {c['evidence']}")
-    print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} "
-          f"in {time.perf_counter() - t0:.0f} s")
-    return 0
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``reproduce`` to an argparse subparsers object; sets ``func``."""
-    p = subparsers.add_parser("reproduce", help="run Section IV of the paper and write its figures and report.md",
-                              description="Run the paper's experiments (Sec. IV) on the simulator; write "
-                                          "Figs. 3-8 as PNG, report.md and results.json into --out.")
-    p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
-    p.add_argument("--quick", action="store_true",
-                   help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_reproduce)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m core.reproduce ...`` is ``hvslab reproduce ...``."""
-    from core.cli import main as hvslab
-
-    return hvslab(["reproduce", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Tests for core.sweep: specs, durable storage, Dask vs serial, interruption and resume.
+"""Tests for core.studies.sweep: specs, durable storage, Dask vs serial, interruption and resume.
 
 Sweeps here are tiny (2 starts per box, both methods, a 12-iteration cap): they test the
 machinery, not the convergence domain.
@@ -19,8 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core import sweep as S
-from core.servo import POSE_UNITS
+from core.servo.loop import POSE_UNITS
+from core.studies import sweep as S
+from hvslab.cli import main as hvslab_main
+from hvslab.studies import add_sweep_parser, cmd_sweep
 
 N, SEED, MAX_IT = 2, 7, 8
 
@@ -153,7 +155,7 @@ def test_local_cluster_binds_loopback_and_matches_serial(serial, specs, tmp_path
         env = client.run(lambda: (os.environ.get("OMP_NUM_THREADS"), os.environ.get("MALLOC_TRIM_THRESHOLD_")))
         assert set(env.values()) == {("1", None)}
         distributed = S.run_sweep(specs, tmp_path / "dask.parquet", client=client, progress=False)
-        used = client.run(lambda: __import__("core.sample").sample._procedural_die_cached.cache_info().currsize)
+        used = client.run(lambda: __import__("core.hardware.sample").hardware.sample._procedural_die_cached.cache_info().currsize)
         # the --scheduler path: an existing cluster reached by its address
         remote = S.run_sweep(specs[:2], tmp_path / "remote.parquet", scheduler=client.scheduler.address,
                              progress=False)
@@ -197,8 +199,8 @@ def test_killed_sweep_loses_nothing_and_resumes_via_the_cli(serial, specs, tmp_p
     expected = [r for r in serial.records if r["start_index"] < n]
     args = ["--n", str(n), "--seed", str(SEED), "--max-iter", str(MAX_IT), "--workers", "0", "--out", str(out),
             "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "core.sweep", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[2])
+    proc = subprocess.Popen([sys.executable, "-m", "hvslab", "sweep", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[3])
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and len(_finished_parts(parts)) < 2 and proc.poll() is None:
@@ -210,7 +212,7 @@ def test_killed_sweep_loses_nothing_and_resumes_via_the_cli(serial, specs, tmp_p
     done = S.read_parts(parts)
     assert 2 <= len(done) < len(expected)
     assert all(json.loads(p.read_text()) for p in _finished_parts(parts))  # no torn file
-    assert S.main([*args, "--resume"]) == 0
+    assert hvslab_main(["sweep", *args, "--resume"]) == 0
     text = capsys.readouterr().out
     assert f"({len(done)} already done)" in text
     for box in ("paper", "doubled"):
@@ -269,11 +271,11 @@ def test_heatmap_is_written(tmp_path):
 
 def test_add_parser_wires_sweep():
     parser = argparse.ArgumentParser()
-    S.add_parser(parser.add_subparsers(dest="command"))
+    add_sweep_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["sweep", "--methods", "intensity", "--n", "5", "--box", "paper", "--box",
                               "wide=1,1,1,1,1,1", "--scheduler", "tcp://10.0.0.1:8786", "--out", "a.parquet",
                               "--resume"])
-    assert args.func is S.cmd_sweep and args.methods == ("intensity",) and args.n == 5
+    assert args.func is cmd_sweep and args.methods == ("intensity",) and args.n == 5
     assert args.box == ["paper", "wide=1,1,1,1,1,1"] and args.scheduler == "tcp://10.0.0.1:8786" and args.resume
     for bad in (["sweep", "--n", "0"], ["sweep", "--methods", "hybrid,hybrid"], ["sweep", "--workers", "-1"]):
         with pytest.raises(SystemExit):

@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from core.sample import procedural_die
-from core.scenarios import scenario_config
-from core.servo import ServoRunner
+from core.hardware.sample import procedural_die
+from core.servo.loop import ServoRunner
+from core.studies.scenarios import scenario_config
 
 SIZES = ((659, 494), (320, 240))
 """At 320 x 240 the view is 1.6 x 1.2 mm (same 5 µm object pixel): the paper-6dof start, 1.1 mm

@@ -32,7 +32,6 @@ and build and cache the die once per process.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import json
@@ -48,10 +47,9 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from core.arguments import finite_number, whole_number
-from core.sample import DieSpec, procedural_die
-from core.servo import POSE_UNITS, ServoRunner, TrialConfig, use_second_core
-from core.stage import AXES, StageLimits, UnreachablePose
+from core.hardware.sample import DieSpec, procedural_die
+from core.hardware.stage import AXES, StageLimits, UnreachablePose
+from core.servo.loop import POSE_UNITS, ServoRunner, TrialConfig, use_second_core
 
 UNITS = ("um", "um", "um", "deg", "deg", "deg")
 START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
@@ -607,80 +605,3 @@ def heatmap(path: Path, records: list[dict], tol_um: float = SUCCESS_UM, tol_deg
 def companion_paths(out: Path) -> tuple[Path, Path]:
     """(heat map PNG, summary JSON) next to the parquet file."""
     return out.with_name(out.stem + "_heatmap.png"), out.with_name(out.stem + "_summary.json")
-
-
-# -- command line ---------------------------------------------------------------------------
-
-
-def _methods(text: str) -> tuple[str, ...]:
-    ms = tuple(m.strip() for m in text.split(",") if m.strip())
-    if not ms or any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
-        raise argparse.ArgumentTypeError(f"{text!r}: give distinct methods among {','.join(METHODS)}")
-    return ms
-
-
-def cmd_sweep(args: argparse.Namespace) -> int:
-    boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
-    specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
-    print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
-    for b in boxes:
-        print(f"  {b.name}: {b.describe()}", file=sys.stderr)
-    try:
-        res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
-                        progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
-    except KeyboardInterrupt:
-        print(f"finished trials are kept in {parts_dir(Path(args.out))}; rerun with --resume to go on",
-              file=sys.stderr)
-        raise
-    summary = summarize(res.records, args.success_um, args.success_deg)
-    summary.update(trials=len(specs), ran=res.ran, resumed=res.skipped, seed=args.seed,
-                   max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
-    png, js = companion_paths(res.out)
-    heatmap(png, res.records, args.success_um, args.success_deg)
-    atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
-    print(format_summary(summary))
-    print(res.report(png, js))
-    return 0
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``sweep`` to an argparse subparsers object; sets ``func``."""
-    p = subparsers.add_parser(
-        "sweep", help="Monte-Carlo convergence domain of the servo laws, on Dask",
-        description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
-                    "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
-                    "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
-                    "sweep.parts/ the moment it completes.")
-    p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
-    p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
-    p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
-                   help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
-                        "(default: paper and doubled, clipped to the stage's travel)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
-                                                          "(default: a LocalCluster on this machine)")
-    p.add_argument("--workers", type=whole_number(0), default=None,
-                   help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
-    p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
-    p.add_argument("--resume", action="store_true",
-                   help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
-    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
-                   help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
-    p.add_argument("--success-um", type=finite_number(0.0, strict=True), default=SUCCESS_UM,
-                   help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
-    p.add_argument("--success-deg", type=finite_number(0.0, strict=True), default=SUCCESS_DEG,
-                   help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_sweep)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m core.sweep ...`` is ``hvslab sweep ...``."""
-    from core.cli import main as hvslab
-
-    return hvslab(["sweep", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Tests for core.features: the 7-tap gradient, L_I (eqs. 8-12), the defocus model (eqs. 13-26),
+"""Tests for core.servo.features: the 7-tap gradient, L_I (eqs. 8-12), the defocus model (eqs. 13-26),
 the gradient-energy feature (eqs. 16-21), the focus-side logic and the photometric feature."""
 
 from __future__ import annotations
@@ -9,9 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.control import Gains, HybridLaw
-from core.defocus import gaussian_blur
-from core.features import (
+from core.blur import gaussian_blur
+from core.geometry import rotation_from_rotvec
+from core.servo.control import Gains, HybridLaw
+from core.servo.features import (
     DERIVATIVE_NOISE_GAIN,
     DefocusModel,
     DefocusPlane,
@@ -19,9 +20,9 @@ from core.features import (
     FocusSide,
     GradientEnergyFeature,
     Intrinsics,
-    coarse_match,
     LuminanceMoments,
     PhotometricFeature,
+    coarse_match,
     crop,
     defocus_interaction,
     feature_gradient,
@@ -31,8 +32,7 @@ from core.features import (
     plane_depth_rates,
     spatial_dG_dsigma,
 )
-from core.geometry import rotation_from_rotvec
-from core.servo import TrialConfig, build_microscope
+from core.servo.loop import TrialConfig, build_microscope
 
 H, W = 240, 320
 M_PX_PER_M = 40e3  # Optics.defocus_px_per_m
@@ -334,7 +334,7 @@ def test_L_G_matches_finite_difference_of_G_over_stage_z(gradient_feature, micro
     """dG/dz of rendered (noise-free) images against L_G (side +1 above focus).
 
     Measured: -0.5 % at 40 µm (sigma 1.6 px), +1.8 % at 90 µm (3.6 px). The points avoid
-    sigma = 2.5 and 5 px, where core.defocus.gaussian_blur jumps (see test_microscope).
+    sigma = 2.5 and 5 px, where core.blur.gaussian_blur jumps (see test_microscope).
     """
     h = 2e-6
     G = lambda zz: gradient_feature.energy(microscope.render(np.array([0, 0, zz, 0, 0, 0])))

@@ -1,4 +1,4 @@
-"""Tests for core.servo: whole trials (paper Sec. IV-C), stepping, light changes, teaching a new
+"""Tests for core.servo.loop: whole trials (paper Sec. IV-C), stepping, light changes, teaching a new
 desired pose, configuration validation and the per-iteration records."""
 
 from __future__ import annotations
@@ -10,11 +10,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from core.cli import UsageError, write_records
-from core.control import Gains
-from core.scenarios import offsets_from_um_deg, scenario_config
-from core.servo import IterationRecord, ServoRunner, StopRule, TrialConfig, use_second_core
-from core.stage import AXES, UnreachablePose
+from core.hardware.stage import AXES, UnreachablePose
+from core.servo.control import Gains
+from core.servo.loop import (
+    IterationRecord,
+    ServoRunner,
+    StopRule,
+    TrialConfig,
+    use_second_core,
+)
+from core.studies.scenarios import offsets_from_um_deg, scenario_config
+from hvslab.cli import UsageError, write_records
 
 SMALL = dict(width_px=320, height_px=240)
 NEAR = (20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01)  # a start offset a few iterations cannot fix
@@ -452,7 +458,7 @@ def test_trial_config_validation(kwargs):
                                     dict(drift_min_um=-1.0), dict(drift_min_um=math.nan),
                                     dict(residual_ratio=1.0), dict(residual_ratio=math.inf)])
 def test_stop_rule_validation(kwargs):
-    from core.servo import StopRule
+    from core.servo.loop import StopRule
 
     with pytest.raises(ValueError):
         StopRule(**kwargs)
@@ -463,7 +469,7 @@ def test_the_wide_focus_dither_needs_the_refinement_phase():
     runner keeps the dither at 0.016 px (0.4 µm at the default m)."""
     from dataclasses import replace
 
-    from core.servo import StopRule
+    from core.servo.loop import StopRule
 
     assert StopRule().focus_dither_px == 0.128
     assert StopRule(refine_iterations=0).focus_dither_px == 0.016
@@ -486,8 +492,8 @@ def test_hybrid_converges_to_an_off_home_target_from_the_wrong_focus_side_prior(
     """Target 1.5 mm up (the focus is set there, as in the paper), start 1 mm below it: the
     start is below focus although the stage is above its mid-travel, so the side prior is
     wrong and the focus-side tracker must flip it."""
-    from core.scenarios import offsets_from_um_deg, scenario_config
-    from core.servo import ServoRunner
+    from core.servo.loop import ServoRunner
+    from core.studies.scenarios import offsets_from_um_deg, scenario_config
 
     runner = ServoRunner(scenario_config("paper-compare", desired=offsets_from_um_deg((0, 0, 1500, 0, 0, 0)),
                                          start_offset=offsets_from_um_deg((0, 0, -1000, 0, 0, 2))))

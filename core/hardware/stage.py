@@ -42,7 +42,12 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from core.geometry import Array, angular_rate_matrix, platform_transform, rotation_from_angles
+from core.geometry import (
+    Array,
+    angular_rate_matrix,
+    platform_transform,
+    rotation_from_angles,
+)
 
 AXES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
 """Pose axis names, in pose-vector order."""

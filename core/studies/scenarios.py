@@ -9,9 +9,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from core.features import gradient_energy
-from core.microscope import SimulatedMicroscope
-from core.servo import DEG, POSE_UNITS, UM, TrialConfig
+from core.hardware.microscope import SimulatedMicroscope
+from core.servo.features import gradient_energy
+from core.servo.loop import DEG, POSE_UNITS, UM, TrialConfig
 
 
 @dataclass(frozen=True)

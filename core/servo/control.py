@@ -261,7 +261,7 @@ class HybridLaw:
         offset; with the offset known, its share of L^T e is taken out before the 5-axis solve,
         so the focus dither does not show up as a wobble of x, y and the tilts. That share is
         z_known times L^T of the image's measured change per metre of stage z where given
-        (``z_response_Lte``, :attr:`core.features.PhotometricFeature.z_response_Lte`), else
+        (``z_response_Lte``, :attr:`core.servo.features.PhotometricFeature.z_response_Lte`), else
         L_I's vz column's prediction (g5 - H[5, z] r_z, r_z = -z_known in the twist's z).
 
         ``xy_coarse_m``: a coarse registration's (x, y) offset (view-centred twist axes, m),

@@ -1,4 +1,4 @@
-"""Tests for the hvslab command line (core.cli): bad input -> one line on stderr and exit code 2."""
+"""Tests for the hvslab command line (hvslab.cli): bad input -> one line on stderr and exit code 2."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.cli import main
-from core.servo import IterationRecord
+from core.servo.loop import IterationRecord
+from hvslab.cli import main
 
 
 def _run(argv):
@@ -210,7 +210,7 @@ def test_plot_of_any_file_is_a_figure_or_one_clear_error(body):
 
 
 def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):
-    from core.servo import ServoRunner
+    from core.servo.loop import ServoRunner
 
     step = ServoRunner.step
 
@@ -244,7 +244,7 @@ def test_sweep_z_json():
 
 def test_bench_json_keys():
     """Not a timing test: the documented keys, and the refinement phase absent from a short trial."""
-    from core import servo
+    from core.servo import loop as servo
 
     rc, out, err = _run(["bench", "--json", "--max-iter=12", "--repeat=2", "--one-core"])
     assert rc == 0, err
@@ -259,7 +259,7 @@ def test_bench_json_keys():
 
 
 def test_trial_switches_map_onto_the_trial_config():
-    from core.cli import build_parser, trial_config
+    from hvslab.cli import build_parser, trial_config
 
     args = build_parser().parse_args(["trial", "--scenario", "paper-compare", "--focus-wobble", "--no-light-compensation"])
     cfg = trial_config(args)

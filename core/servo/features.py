@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.defocus import gaussian_blur
+from core.blur import gaussian_blur
 
 DERIVATIVE_TAPS = np.array([-112.0, -913.0, -2047.0, 0.0, 2047.0, 913.0, 112.0], np.float32) / 8418.0
 """Correlation kernel of the 7-tap derivative filter (unit gain on a linear ramp)."""
@@ -339,7 +339,7 @@ class PhotometricFeature:
         """L^T of the measured z response, in the desired mode against I* itself (else None).
 
         The hybrid law takes the known z offset's share out of L^T e before its 5-axis solve
-        (:meth:`core.control.HybridLaw.compute`). L_I's vz column predicts that share only
+        (:meth:`core.servo.control.HybridLaw.compute`). L_I's vz column predicts that share only
         roughly: on the die's pixel-scale texture the rendered image moved 1.0-2.5x as much per
         axis, so the rest of the focus dither leaked into x, y and the tilts, alternating with it
         (±0.02° in rx at home, ±0.07° in ry 3 mm off, measured), which is what the refinement
@@ -850,7 +850,7 @@ class FocusPeak:
     steeper the part of the peak the samples see: the fit's std falls about as 1/dither.
     But a z move also scales the image by dZ/Z, outside the 5 axes the hybrid drives from
     intensity: the hybrid law takes the known offset's share out of its 5-axis solve
-    (:meth:`core.control.HybridLaw.compute`, ``z_known_m``), and the servo's refinement phase
+    (:meth:`core.servo.control.HybridLaw.compute`, ``z_known_m``), and the servo's refinement phase
     (lam/8) averages out what is left; see :attr:`core.servo.StopRule.focus_dither_px`.
     ``max_dither_m`` caps it in metres: the runner passes :data:`MAX_DITHER_SCALE` times the
     projection distance (3.2 µm at Z = 0.1 m, a 0.01 px scale change at the frame corner);

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.arguments import finite_number, whole_number
+from hvslab.arguments import finite_number, whole_number
 
 
 class UsageError(Exception):
@@ -127,17 +127,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: ./hvslab-records)")
     w.add_argument("--no-records", action="store_true", help="keep the records in memory only")
 
-    from core import dof_study, reproduce, sweep
+    from hvslab.studies import (
+        add_dof_study_parser,
+        add_reproduce_parser,
+        add_sweep_parser,
+    )
 
-    reproduce.add_parser(sub)
-    sweep.add_parser(sub)
-    dof_study.add_parser(sub)
+    add_reproduce_parser(sub)
+    add_sweep_parser(sub)
+    add_dof_study_parser(sub)
     return p
 
 
 def trial_config(args: argparse.Namespace):
-    from core.control import Gains
-    from core.scenarios import offsets_from_um_deg, scenario_config
+    from core.servo.control import Gains
+    from core.studies.scenarios import offsets_from_um_deg, scenario_config
 
     overrides: dict = {"method": args.method, "noise": args.noise, "seed": args.seed}
     if args.start is not None:
@@ -165,7 +169,7 @@ def trial_config(args: argparse.Namespace):
 
 
 def write_records(path: Path, runner) -> None:
-    from core.servo import IterationRecord
+    from core.servo.loop import IterationRecord
 
     try:
         path = _records_path(str(path))
@@ -186,7 +190,7 @@ def write_records(path: Path, runner) -> None:
 
 
 def cmd_trial(args) -> int:
-    from core.servo import ServoRunner
+    from core.servo.loop import ServoRunner
 
     runner = ServoRunner(trial_config(args))
     try:
@@ -205,7 +209,7 @@ def cmd_trial(args) -> int:
     if args.out is not None:
         write_records(args.out, runner)
     if args.plot is not None:
-        from core.reproduce import fig4, trial_result
+        from core.studies.reproduce import fig4, trial_result
 
         c = runner.config
         fig4(args.plot, trial_result("trial", "hvslab trial", runner),
@@ -218,8 +222,8 @@ def cmd_trial(args) -> int:
 
 
 def cmd_sweep_z(args) -> int:
-    from core.scenarios import z_sweep
-    from core.servo import TrialConfig, build_microscope
+    from core.servo.loop import TrialConfig, build_microscope
+    from core.studies.scenarios import z_sweep
 
     zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed,
                                                  defocus_px_per_m=args.defocus_gain * 1e3)))
@@ -240,8 +244,8 @@ def _pct(value: float | None) -> str:
 
 
 def cmd_bench(args) -> int:
-    from core.bench import iteration_benchmark
-    from core.servo import use_second_core
+    from core.servo.loop import use_second_core
+    from core.studies.bench import iteration_benchmark
 
     previous = use_second_core(not args.one_core)
     try:
@@ -286,8 +290,8 @@ def cmd_serve(args) -> int:
 def cmd_plot(args) -> int:
     """Re-plot saved records; the JSON beside a web-lab CSV gives the trial's status."""
     from core.records import read_records
-    from core.reproduce import TrialResult, fig4
-    from core.servo import TrialConfig
+    from core.servo.loop import TrialConfig
+    from core.studies.reproduce import TrialResult, fig4
 
     if not args.records.is_file():
         raise UsageError(f"{args.records}: no such file")
@@ -314,7 +318,7 @@ COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "ser
 
 
 def main(argv: list[str] | None = None) -> int:
-    from core.stage import UnreachablePose
+    from core.hardware.stage import UnreachablePose
 
     argv = list(sys.argv[1:] if argv is None else argv)
     # "--start -500,0,..." would read as an option: glue vector values to their flag.

@@ -1,13 +1,13 @@
-"""Tests for core.microscope (projection, defocus eq. 15, exposure and noise) and core.defocus."""
+"""Tests for core.hardware.microscope (projection, defocus eq. 15, exposure and noise) and core.blur."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.defocus import gaussian_blur
-from core.features import image_gradient
-from core.servo import TrialConfig, build_microscope
+from core.blur import gaussian_blur
+from core.servo.features import image_gradient
+from core.servo.loop import TrialConfig, build_microscope
 from tests.conftest import SMALL_H, SMALL_W, small_microscope
 
 M = 40e3  # Optics.defocus_px_per_m
@@ -153,7 +153,7 @@ def test_a_blurred_frame_sees_the_scene_beyond_its_edge(textured, z_um):
     pixels included, at 4, 40 and 112 px of blur: the lens blurs light from outside the field
     into the edge (mirroring the view at its edge was up to 0.29 in albedo off at 40 px), and
     the downsampled large blurs barely depend on where the scene falls on their grid."""
-    from core.servo import TrialConfig, build_microscope
+    from core.servo.loop import TrialConfig, build_microscope
 
     big = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W + 100, height_px=SMALL_H + 100))
     q = _pose(z=z_um * 1e-6, rz=0.01)
@@ -169,7 +169,7 @@ def test_large_blurs_from_the_mip_levels_match_the_exact_gaussian(textured, z_um
     full-resolution scene at 12, 40 and 112 px."""
     import cv2
 
-    from core.microscope import MIP_MIN_SIGMA_PX
+    from core.hardware.microscope import MIP_MIN_SIGMA_PX
 
     q = _pose(z=z_um * 1e-6, rz=0.01)
     T = textured.die_in_camera(q)
@@ -184,7 +184,7 @@ def test_large_blurs_from_the_mip_levels_match_the_exact_gaussian(textured, z_um
 def test_a_blur_past_the_coarsest_mip_level_keeps_its_grid():
     """3000 px of blur (a 1.2 px/µm defocus gain, 2.5 mm off focus) is rendered on the coarsest
     mip grid: a smooth frame, no error."""
-    from core.servo import TrialConfig, build_microscope
+    from core.servo.loop import TrialConfig, build_microscope
 
     m = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, defocus_px_per_m=1.2e6))
     img = m.defocused_albedo(m.die_in_camera(_pose(z=2.5e-3)))
@@ -218,7 +218,7 @@ def _per_pixel_small_blur(m, q):
 def test_a_barely_tilted_die_is_blurred_uniformly_within_the_tolerance(textured, z_um, rx_deg):
     """Where the uneven part of the blur changes no pixel by more than 0.25 grey, one mean blur
     is used; the bound holds against the per-pixel render."""
-    from core.microscope import UNEVEN_BLUR_TOLERANCE_GREY
+    from core.hardware.microscope import UNEVEN_BLUR_TOLERANCE_GREY
 
     q = _pose(z=z_um * 1e-6, rx=np.deg2rad(rx_deg))
     T = textured.die_in_camera(q)
@@ -327,7 +327,7 @@ def test_view_depth_spread_is_the_tilt_across_the_view(textured, rx_deg, ry_deg)
 
 
 # ----------------------------------------------------------------------------------------
-# core.defocus.gaussian_blur: eq. 14 at every scale
+# core.blur.gaussian_blur: eq. 14 at every scale
 # ----------------------------------------------------------------------------------------
 
 def _delta_moments(sigma, n_phases=16, size=256):
@@ -379,9 +379,9 @@ def test_gaussian_blur_identity_below_threshold():
 
 def test_stage_camera_follows_the_stage_pose():
     """StageCamera is the Camera protocol over the simulator: its image is the render at the stage's pose."""
-    from core.microscope import StageCamera
-    from core.sample import procedural_die
-    from core.stage import SimulatedHexapod
+    from core.hardware.microscope import StageCamera
+    from core.hardware.sample import procedural_die
+    from core.hardware.stage import SimulatedHexapod
     from tests.conftest import small_microscope
 
     microscope = small_microscope(procedural_die())

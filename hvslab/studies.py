@@ -1,0 +1,204 @@
+"""The study subcommands: ``reproduce``, ``sweep`` and ``dof-study`` (argparse on top of core.studies)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from core.servo.loop import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
+from core.studies.dof_study import (
+    CASES,
+    DEFAULT_MICROSCOPES,
+    IVB_BOUNDS,
+    Microscope,
+    format_verdicts,
+    study_specs,
+    verdict_map,
+    verdicts,
+)
+from core.studies.dof_study import DEFAULT_MAX_ITERATIONS as DOF_MAX_ITERATIONS
+from core.studies.dof_study import companion_paths as dof_companion_paths
+from core.studies.reproduce import (
+    FIGURES,
+    FULL_MAX_ITERATIONS,
+    QUICK_MAX_ITERATIONS,
+    reproduce,
+)
+from core.studies.sweep import (
+    DEFAULT_MAX_ITERATIONS,
+    METHODS,
+    SUCCESS_DEG,
+    SUCCESS_UM,
+    atomic_write_bytes,
+    companion_paths,
+    default_boxes,
+    format_summary,
+    heatmap,
+    make_specs,
+    parse_box,
+    parts_dir,
+    run_sweep,
+    summarize,
+)
+from hvslab.arguments import finite_number, whole_number
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress)
+    for c in results["claims"]:
+        print(f"[{'ok' if c['holds'] else 'FAIL'}] {c['where']}: {c['claim']} -- {c['evidence']}")
+    print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} "
+          f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``reproduce`` to an argparse subparsers object; sets ``func``."""
+    p = subparsers.add_parser("reproduce", help="run Section IV of the paper and write its figures and report.md",
+                              description="Run the paper's experiments (Sec. IV) on the simulator; write "
+                                          "Figs. 3-8 as PNG, report.md and results.json into --out.")
+    p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
+    p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_reproduce)
+    return p
+
+
+
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    ms = tuple(m.strip() for m in text.split(",") if m.strip())
+    if not ms or any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
+        raise argparse.ArgumentTypeError(f"{text!r}: give distinct methods among {','.join(METHODS)}")
+    return ms
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
+    specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
+    print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
+    for b in boxes:
+        print(f"  {b.name}: {b.describe()}", file=sys.stderr)
+    try:
+        res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
+    except KeyboardInterrupt:
+        print(f"finished trials are kept in {parts_dir(Path(args.out))}; rerun with --resume to go on",
+              file=sys.stderr)
+        raise
+    summary = summarize(res.records, args.success_um, args.success_deg)
+    summary.update(trials=len(specs), ran=res.ran, resumed=res.skipped, seed=args.seed,
+                   max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
+    png, js = companion_paths(res.out)
+    heatmap(png, res.records, args.success_um, args.success_deg)
+    atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
+    print(format_summary(summary))
+    print(res.report(png, js))
+    return 0
+
+
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``sweep`` to an argparse subparsers object; sets ``func``."""
+    p = subparsers.add_parser(
+        "sweep", help="Monte-Carlo convergence domain of the servo laws, on Dask",
+        description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
+                    "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
+                    "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
+                    "sweep.parts/ the moment it completes.")
+    p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
+    p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
+    p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
+                   help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
+                        "(default: paper and doubled, clipped to the stage's travel)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
+                                                          "(default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=whole_number(0), default=None,
+                   help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
+    p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
+    p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
+    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
+                   help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
+    p.add_argument("--success-um", type=finite_number(0.0, strict=True), default=SUCCESS_UM,
+                   help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
+    p.add_argument("--success-deg", type=finite_number(0.0, strict=True), default=SUCCESS_DEG,
+                   help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+def parse_microscope(text: str) -> Microscope:
+    """``M:D``: blur px per mm of defocus, projection distance in mm."""
+    try:
+        m, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100") from None
+    lo, hi = MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3
+    if not (math.isfinite(m) and m > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: the defocus gain must be a number > 0 px/mm")
+    if not (math.isfinite(d) and lo <= d <= hi):
+        raise argparse.ArgumentTypeError(f"{text!r}: the projection distance must be {lo:g}-{hi:g} mm")
+    return Microscope(m, d)
+
+
+def parquet_path(text: str) -> Path:
+    """The study's result file: a .parquet path (checked before any trial runs)."""
+    path = Path(text)
+    if path.suffix.lower() != ".parquet":
+        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .parquet")
+    return path
+
+
+
+def cmd_dof_study(args: argparse.Namespace) -> int:
+    microscopes = args.microscope or [Microscope(m, d) for m, d in DEFAULT_MICROSCOPES]
+    specs = study_specs(microscopes, args.seeds, args.interaction, args.max_iter)
+    print(f"{len(specs)} trials: {len(microscopes)} microscope(s) x {args.seeds} seed(s) x {len(CASES)}",
+          file=sys.stderr)
+    res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, progress=not args.no_progress)
+    rows = verdicts(res.records)
+    js, png = dof_companion_paths(res.out)
+    atomic_write_bytes(js, (json.dumps({"interaction": args.interaction, "max_iterations": args.max_iter,
+                                         "ivb_bounds": IVB_BOUNDS, "verdicts": rows}, indent=1) + "\n").encode())
+    verdict_map(png, rows, microscopes)
+    print(format_verdicts(rows))
+    print(res.report(js, png))
+    if args.json:
+        print(json.dumps({"verdicts": rows}))
+    return 0
+
+
+def add_dof_study_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``dof-study`` to an argparse subparsers object; sets ``func``."""
+    p = subparsers.add_parser(
+        "dof-study", help="which microscopes (depth of field, perspective) reproduce Sec. IV-B and IV-C",
+        description="For each microscope M:D (blur px per mm of defocus : projection distance mm) and seed, "
+                    "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
+                    "and says which of the paper's claims hold.")
+    p.add_argument("--microscope", type=parse_microscope, action="append", metavar="M:D",
+                   help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
+    p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
+    p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
+                   help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
+                        "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
+                        "away from focus at m = 40)")
+    p.add_argument("--max-iter", type=whole_number(1), default=DOF_MAX_ITERATIONS,
+                   help=f"iteration cap per trial (default {DOF_MAX_ITERATIONS})")
+    p.add_argument("--workers", type=whole_number(0), default=None,
+                   help="Dask worker processes (default: CPU count; 0 = serial, no Dask)")
+    p.add_argument("--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)")
+    p.add_argument("--resume", action="store_true", help="skip the trials already done with the same definition")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the verdicts as one JSON line last")
+    p.set_defaults(func=cmd_dof_study)
+    return p
