@@ -64,7 +64,7 @@ def run(seconds: float, presses: int) -> dict:
     import viser
     from playwright.sync_api import sync_playwright
 
-    from core.servo.loop import StopRule
+    from core.servo.stop import StopRule
     from webapp.app import AppSettings, build_app
     from webapp.lab import LabSettings, SetLight, SetSpeed
 

@@ -10,7 +10,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from core.servo.loop import IterationRecord, TrialConfig
+from core.servo.config import TrialConfig
+from core.servo.record import IterationRecord
 
 
 class TrialJournal:

@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def trial_config(args: argparse.Namespace):
-    from core.servo.control import Gains
+    from core.servo.laws import Gains
     from core.studies.scenarios import offsets_from_um_deg, scenario_config
 
     overrides: dict = {"method": args.method, "noise": args.noise, "seed": args.seed}
@@ -169,7 +169,7 @@ def trial_config(args: argparse.Namespace):
 
 
 def write_records(path: Path, runner) -> None:
-    from core.servo.loop import IterationRecord
+    from core.servo.record import IterationRecord
 
     try:
         path = _records_path(str(path))
@@ -190,7 +190,7 @@ def write_records(path: Path, runner) -> None:
 
 
 def cmd_trial(args) -> int:
-    from core.servo.loop import ServoRunner
+    from core.trial import ServoRunner
 
     runner = ServoRunner(trial_config(args))
     try:
@@ -222,8 +222,9 @@ def cmd_trial(args) -> int:
 
 
 def cmd_sweep_z(args) -> int:
-    from core.servo.loop import TrialConfig, build_microscope
+    from core.servo.config import TrialConfig
     from core.studies.scenarios import z_sweep
+    from core.trial import build_microscope
 
     zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed,
                                                  defocus_px_per_m=args.defocus_gain * 1e3)))
@@ -244,14 +245,9 @@ def _pct(value: float | None) -> str:
 
 
 def cmd_bench(args) -> int:
-    from core.servo.loop import use_second_core
     from core.studies.bench import iteration_benchmark
 
-    previous = use_second_core(not args.one_core)
-    try:
-        result = iteration_benchmark(max_iterations=args.max_iter, repeat=args.repeat)
-    finally:
-        use_second_core(previous)
+    result = iteration_benchmark(max_iterations=args.max_iter, repeat=args.repeat, one_core=args.one_core)
     if args.json:
         print(json.dumps(result))
     else:
@@ -290,7 +286,7 @@ def cmd_serve(args) -> int:
 def cmd_plot(args) -> int:
     """Re-plot saved records; the JSON beside a web-lab CSV gives the trial's status."""
     from core.records import read_records
-    from core.servo.loop import TrialConfig
+    from core.servo.config import TrialConfig
     from core.studies.reproduce import TrialResult, fig4
 
     if not args.records.is_file():

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from core.servo.loop import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
+from core.servo.config import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
 from core.studies.dof_study import (
     CASES,
     DEFAULT_MICROSCOPES,

@@ -29,9 +29,12 @@ from numpy.typing import NDArray
 from core.hardware.sample import Die
 from core.hardware.stage import AXES, UnreachablePose
 from core.records import TrialJournal
-from core.servo.control import Gains
-from core.servo.loop import IterationRecord, ServoRunner, StopRule, TrialConfig
+from core.servo.config import TrialConfig
+from core.servo.laws import Gains
+from core.servo.record import IterationRecord
+from core.servo.stop import StopRule
 from core.studies.scenarios import SCENARIOS, scenario_config, z_sweep
+from core.trial import ServoRunner
 
 Method = Literal["hybrid", "intensity"]
 METHODS: tuple[str, ...] = ("hybrid", "intensity")

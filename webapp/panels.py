@@ -21,9 +21,9 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from core.servo.control import Gains
-from core.servo.loop import POSE_UNITS
+from core.servo.laws import Gains
 from core.studies.scenarios import SCENARIOS
+from core.units import POSE_UNITS
 from webapp.lab import (
     LIGHT_RANGE,
     METHODS,

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.blur import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
+from core.camera_model import PinholeCamera
 from core.geometry import homogeneous, invert, platform_transform
 from core.hardware.sample import Die
 
@@ -162,8 +163,8 @@ class SimulatedMicroscope:
         """Z_focus: depth (m, along the optical axis) of the focal plane; the focus knob."""
         self.T_PD = homogeneous(np.eye(3), np.array([0.0, 0.0, die.spec.thickness_m]))
         u0, v0 = o.principal_point
-        self.K = np.array([[o.px, 0.0, u0], [0.0, o.px, v0], [0.0, 0.0, 1.0]])
-        self._corners = np.array([[0, 0], [o.width_px - 1, 0], [0, o.height_px - 1], [o.width_px - 1, o.height_px - 1]], float)
+        self.camera_model = PinholeCamera(o.px, o.px, u0, v0, o.width_px, o.height_px)
+        self.K = self.camera_model.K
         grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
 
@@ -198,15 +199,11 @@ class SimulatedMicroscope:
 
     def image_from_die(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
         """Homography from die-plane metres (a, b) to pixels (u, v)."""
-        return self.K @ np.column_stack([T_cD[:3, 0], T_cD[:3, 1], T_cD[:3, 3]])
+        return self.camera_model.homography(T_cD)
 
     def depth(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]:
         """Depth Z (m, along the optical axis) of the die point seen at pixels ``uv`` (N x 2)."""
-        n = T_cD[:3, 2]
-        d = n @ T_cD[:3, 3]
-        x = (uv[:, 0] - self.K[0, 2]) / self.K[0, 0]
-        y = (uv[:, 1] - self.K[1, 2]) / self.K[1, 1]
-        return d / (n[0] * x + n[1] * y + n[2])
+        return self.camera_model.plane_depth(T_cD, uv)
 
     def defocus_sigma(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]:
         """Defocus blur sigma = m |Z - Z_focus| (eq. 15) in pixels at pixels ``uv``."""
@@ -220,23 +217,18 @@ class SimulatedMicroscope:
 
     def view_centre_depth(self, q: NDArray[np.float64]) -> float:
         """Depth (m) of the die point seen at the principal point at stage pose ``q``."""
-        return float(self.depth(self.die_in_camera(q), self.K[:2, 2][None, :])[0])
+        return self.camera_model.centre_depth(self.die_in_camera(q))
 
     def view_depth_spread_m(self, q: NDArray[np.float64]) -> float:
         """Largest |Z - Z_centre| (m) over the view's corners at stage pose ``q``: 0 for a level
         die, theta h for one tilted by theta (h the view's half extent across the tilt axis).
         Times m it is the corners' blur (eq. 15) with the focus at the view centre."""
-        depth = self.depth(self.die_in_camera(q), self._corners)
-        return float(np.max(np.abs(depth - self.view_centre_depth(q))))
+        return self.camera_model.depth_spread_m(self.die_in_camera(q))
 
     def die_covers_view(self, q: NDArray[np.float64]) -> bool:
         """True when every image corner sees the die's top face."""
-        T = self.die_in_camera(q)
-        Hinv = np.linalg.inv(self.image_from_die(T))
-        ab = np.c_[self._corners, np.ones(4)] @ Hinv.T
-        ab = ab[:, :2] / ab[:, 2:]
         s = self.die.spec
-        return bool(np.all(np.abs(ab[:, 0]) < s.width_m / 2) and np.all(np.abs(ab[:, 1]) < s.height_m / 2))
+        return self.camera_model.rectangle_covers_view(self.die_in_camera(q), s.width_m, s.height_m)
 
     # -- image formation -----------------------------------------------------------------
     def sharp_albedo(self, T_cD: NDArray[np.float64], margin_px: int = 0) -> NDArray[np.float32]:
@@ -425,3 +417,7 @@ class StageCamera:
 
     def grab(self) -> NDArray[np.uint8]:
         return self.microscope.render(self.stage.pose())
+
+    def grab_frames(self, n: int) -> list[NDArray[np.uint8]]:
+        """``n`` frames in a row, as ``n`` grabs give them (the scene defocused once)."""
+        return self.microscope.render_frames(self.stage.pose(), n)

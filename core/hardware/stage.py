@@ -410,6 +410,14 @@ class SimulatedHexapod:
         """Current pose (6,), metres and radians."""
         return self._pose.copy()
 
+    def reachable(self, q: ArrayLike) -> tuple[bool, str]:
+        """(whether pose ``q`` is within the travel limits and the leg workspace, why not)."""
+        return self._geometry.reachable(q, self._limits)
+
+    def pose_rate_jacobian(self, q: ArrayLike) -> Array:
+        """J_n(q) of eq. 4: stage pose rates -> platform twist at the pivot, in F."""
+        return self._geometry.pose_rate_jacobian(q)
+
     def leg_lengths(self) -> Array:
         """Leg lengths (6,) at the current pose, metres."""
         return self._geometry.leg_lengths(self._pose)

@@ -7,8 +7,8 @@ import time
 import numpy as np
 
 from core.hardware.sample import procedural_die
-from core.servo.loop import ServoRunner
 from core.studies.scenarios import scenario_config
+from core.trial import ServoRunner
 
 SIZES = ((659, 494), (320, 240))
 """At 320 x 240 the view is 1.6 x 1.2 mm (same 5 µm object pixel): the paper-6dof start, 1.1 mm
@@ -18,7 +18,7 @@ intensity error grown above 3x its minimum), so that median covers the approach 
 
 
 def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
-                        repeat: int = 1) -> dict[str, dict[str, float | None]]:
+                        repeat: int = 1, one_core: bool = False) -> dict[str, dict[str, float | None]]:
     """Run a paper-6dof trial at each size; return median render/features/control/total ms.
 
     With ``repeat`` > 1 the same seeded trial runs that many times (identical work, iteration
@@ -39,7 +39,7 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     for w, h in SIZES:
         before = cpu_times()
         runs = [_timed_trial(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
-                             die, warmup) for _ in range(repeat)]
+                             die, warmup, one_core) for _ in range(repeat)]
         if len({t.shape for t, _ in runs}) != 1:
             raise ValueError(f"the repeated {w}x{h} trials differ in length: not the same work")
         times = np.min([t for t, _ in runs], axis=0)  # (iterations, 5): render, features, control, total, step
@@ -55,10 +55,10 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     return out
 
 
-def _timed_trial(config, die, warmup: int) -> tuple[np.ndarray, np.ndarray]:
+def _timed_trial(config, die, warmup: int, one_core: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per-iteration (render, features, control, total, whole step) ms after ``warmup``, and
     which iterations refine."""
-    runner = ServoRunner(config, die)
+    runner = ServoRunner(config, die, one_core=one_core)
     recs, step_ms = [], []
     while not runner.done:
         t0 = time.perf_counter()

@@ -37,15 +37,11 @@ from typing import Callable
 import numpy as np
 
 from core.hardware.stage import AXES
-from core.servo.loop import (
-    DEG,
-    UM,
-    IterationRecord,
-    ServoRunner,
-    TrialConfig,
-    build_microscope,
-)
+from core.servo.config import TrialConfig
+from core.servo.record import IterationRecord
 from core.studies.scenarios import offsets_from_um_deg, scenario_config, z_sweep
+from core.trial import ServoRunner, build_microscope
+from core.units import DEG, UM
 
 ERROR_KEYS = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
 AXIS_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")

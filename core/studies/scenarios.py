@@ -10,8 +10,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from core.hardware.microscope import SimulatedMicroscope
+from core.servo.config import TrialConfig
 from core.servo.features import gradient_energy
-from core.servo.loop import DEG, POSE_UNITS, UM, TrialConfig
+from core.units import DEG, POSE_UNITS, UM
 
 
 @dataclass(frozen=True)

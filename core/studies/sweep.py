@@ -49,7 +49,9 @@ import numpy as np
 
 from core.hardware.sample import DieSpec, procedural_die
 from core.hardware.stage import AXES, StageLimits, UnreachablePose
-from core.servo.loop import POSE_UNITS, ServoRunner, TrialConfig, use_second_core
+from core.servo.config import TrialConfig
+from core.trial import ServoRunner
+from core.units import POSE_UNITS
 
 UNITS = ("um", "um", "um", "deg", "deg", "deg")
 START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
@@ -205,7 +207,6 @@ def _limit_threads_in_worker() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    use_second_core(False)
     _THREADS_LIMITED = True
 
 
@@ -219,7 +220,7 @@ def run_trial(spec: TrialSpec) -> dict:
            "seed": int(cfg.seed), "spec_hash": spec.spec_hash,
            **{c: float(v) for c, v in zip(START_COLUMNS, start)}}
     try:
-        runner = ServoRunner(cfg, procedural_die(spec.die))
+        runner = ServoRunner(cfg, procedural_die(spec.die), one_core=_THREADS_LIMITED)
     except UnreachablePose as exc:
         rec.update(converged=False, iterations=0, stop_reason=f"start unreachable: {exc}",
                    **{c: math.nan for c in ERROR_COLUMNS})

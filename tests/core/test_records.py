@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from core.records import TrialJournal, read_records
-from core.servo.loop import IterationRecord, ServoRunner, TrialConfig
+from core.servo.config import TrialConfig
+from core.servo.record import IterationRecord
+from core.trial import ServoRunner
 
 SMALL = dict(width_px=320, height_px=240, start_offset=(20e-6, -10e-6, 100e-6, 0.0, 0.0, 0.01), max_iterations=5)
 

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.servo.loop import IterationRecord
+from core.servo.record import IterationRecord
 from hvslab.cli import main
 
 
@@ -210,7 +210,7 @@ def test_plot_of_any_file_is_a_figure_or_one_clear_error(body):
 
 
 def test_an_interrupted_trial_keeps_the_iterations_it_ran(tmp_path, monkeypatch):
-    from core.servo.loop import ServoRunner
+    from core.trial import ServoRunner
 
     step = ServoRunner.step
 
@@ -244,11 +244,8 @@ def test_sweep_z_json():
 
 def test_bench_json_keys():
     """Not a timing test: the documented keys, and the refinement phase absent from a short trial."""
-    from core.servo import loop as servo
-
     rc, out, err = _run(["bench", "--json", "--max-iter=12", "--repeat=2", "--one-core"])
     assert rc == 0, err
-    assert servo._FEATURE_WORKER is servo._SECOND_CORE  # --one-core does not outlive the command
     result = json.loads(out.strip().splitlines()[-1])
     assert set(result) == {"659x494", "320x240"}
     for r in result.values():

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.servo.loop import POSE_UNITS
+from core.units import POSE_UNITS
 from tests.webapp.conftest import start_app
 from webapp.lab import Pause, SetDesiredPose
 

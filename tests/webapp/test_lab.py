@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.hardware.stage import HexapodGeometry, StageLimits
-from core.servo.loop import IterationRecord
+from core.servo.record import IterationRecord
 from core.studies.scenarios import SCENARIOS
 from webapp.lab import (
     ChoosePreset,

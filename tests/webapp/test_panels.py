@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.servo.loop import POSE_UNITS
+from core.units import POSE_UNITS
 from webapp.lab import (
     LIGHT_RANGE,
     NOISE_RANGE,

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from core.blur import gaussian_blur
+from core.servo.config import TrialConfig
 from core.servo.features import image_gradient
-from core.servo.loop import TrialConfig, build_microscope
+from core.trial import build_microscope
 from tests.conftest import SMALL_H, SMALL_W, small_microscope
 
 M = 40e3  # Optics.defocus_px_per_m
@@ -153,7 +154,8 @@ def test_a_blurred_frame_sees_the_scene_beyond_its_edge(textured, z_um):
     pixels included, at 4, 40 and 112 px of blur: the lens blurs light from outside the field
     into the edge (mirroring the view at its edge was up to 0.29 in albedo off at 40 px), and
     the downsampled large blurs barely depend on where the scene falls on their grid."""
-    from core.servo.loop import TrialConfig, build_microscope
+    from core.servo.config import TrialConfig
+    from core.trial import build_microscope
 
     big = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W + 100, height_px=SMALL_H + 100))
     q = _pose(z=z_um * 1e-6, rz=0.01)
@@ -184,7 +186,8 @@ def test_large_blurs_from_the_mip_levels_match_the_exact_gaussian(textured, z_um
 def test_a_blur_past_the_coarsest_mip_level_keeps_its_grid():
     """3000 px of blur (a 1.2 px/µm defocus gain, 2.5 mm off focus) is rendered on the coarsest
     mip grid: a smooth frame, no error."""
-    from core.servo.loop import TrialConfig, build_microscope
+    from core.servo.config import TrialConfig
+    from core.trial import build_microscope
 
     m = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, defocus_px_per_m=1.2e6))
     img = m.defocused_albedo(m.die_in_camera(_pose(z=2.5e-3)))

@@ -11,13 +11,11 @@ from hypothesis import strategies as st
 
 from core.blur import gaussian_blur
 from core.geometry import rotation_from_rotvec
-from core.servo.control import Gains, HybridLaw
+from core.servo.config import TrialConfig
 from core.servo.features import (
     DERIVATIVE_NOISE_GAIN,
     DefocusModel,
     DefocusPlane,
-    FocusPeak,
-    FocusSide,
     GradientEnergyFeature,
     Intrinsics,
     LuminanceMoments,
@@ -32,7 +30,10 @@ from core.servo.features import (
     plane_depth_rates,
     spatial_dG_dsigma,
 )
-from core.servo.loop import TrialConfig, build_microscope
+from core.servo.laws import Gains, HybridLaw
+from core.servo.zdrive.peak import FocusPeak
+from core.servo.zdrive.side import FocusSide
+from core.trial import build_microscope
 
 H, W = 240, 320
 M_PX_PER_M = 40e3  # Optics.defocus_px_per_m

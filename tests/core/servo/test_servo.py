@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 
 from core.hardware.stage import AXES, UnreachablePose
-from core.servo.control import Gains
-from core.servo.loop import (
-    IterationRecord,
-    ServoRunner,
-    StopRule,
-    TrialConfig,
-    use_second_core,
-)
+from core.servo.config import TrialConfig
+from core.servo.laws import Gains
+from core.servo.loop import aligned
+from core.servo.targets import pose_problem
+from core.servo.teaching import z_step_frames
+from core.servo.record import IterationRecord
+from core.servo.stop import StopRule
 from core.studies.scenarios import offsets_from_um_deg, scenario_config
+from core.trial import ServoRunner
 from hvslab.cli import UsageError, write_records
 
 SMALL = dict(width_px=320, height_px=240)
@@ -172,8 +172,8 @@ def test_iteration_limit_says_what_was_missing(z_um, out_of_focus):
     reason = runner.stop_reason
     assert reason.startswith("max iterations (12) reached without convergence: not settled on ")
     named = reason.split("not settled on ")[1].split(" (")[0].split(", ")
-    assert named == [AXES[i] for i, _ in runner._unsettled] and "rz" in named
-    ratio = runner.records[-1].G_per_pixel / runner.gradient.G_desired
+    assert named == [AXES[i] for i, _ in runner.loop.stop.unsettled] and "rz" in named
+    ratio = runner.records[-1].G_per_pixel / runner.loop.gradient.G_desired
     assert f"G at {100 * ratio:.0f} % of G*" in reason if ratio >= 0.1 else f"G at {100 * ratio:.2g} % of G*" in reason
     assert (ratio < 0.5) == out_of_focus == ("still out of focus" in reason)
 
@@ -260,35 +260,35 @@ def test_focus_height_follows_the_viewed_point_not_the_stage_z():
     runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
     q0 = runner.desired_pose
     depth0 = runner.microscope.view_centre_depth(q0)
-    assert runner.focus_height(q0) == pytest.approx(q0[2], abs=1e-12)
+    assert runner.loop.focus_height(q0) == pytest.approx(q0[2], abs=1e-12)
     for dq in ((0, 0, 2e-6, 0, 0, 0), (0, 0, 0, 0, 1e-3, 0), (0, 0, 0, -1e-3, 0, 0), (0, 0, 1e-6, 5e-4, -5e-4, 1e-3)):
         q = q0 + np.array(dq)
-        lift = runner.focus_height(q) - q0[2]
+        lift = runner.loop.focus_height(q) - q0[2]
         # the stage looks up the optical axis: a lift of the viewed point is a shorter depth. The
         # two differ at second order (lever x angle^2, lateral shift x slope: ~1 nm at 1 mrad).
         assert lift == pytest.approx(depth0 - runner.microscope.view_centre_depth(q), abs=3e-9)
     # 1 mrad of ry about a pivot 3 mm away lifts the viewed point ~3 um, with q_z unchanged
-    assert abs(runner.focus_height(q0 + np.array([0, 0, 0, 0, 1e-3, 0])) - q0[2]) > 2e-6
+    assert abs(runner.loop.focus_height(q0 + np.array([0, 0, 0, 0, 1e-3, 0])) - q0[2]) > 2e-6
 
 
 def test_set_gains_reaches_the_law(small_runner):
     g = Gains(lam=5.0)
     small_runner.set_gains(g)
-    assert small_runner.law.gains is g and small_runner.gains is g
+    assert small_runner.loop.law.gains is g and small_runner.gains is g
 
 
 def test_set_desired_unreachable_leaves_the_trial_intact(small_runner):
     small_runner.step()
     before = dict(pose=small_runner.stage.pose(), desired=small_runner.desired_pose.copy(),
                   image=small_runner.desired_image.copy(), T=small_runner.T_cD_desired.copy(),
-                  photometric=small_runner.photometric, n=len(small_runner.records))
+                  photometric=small_runner.loop.photometric, n=len(small_runner.records))
     with pytest.raises(UnreachablePose):
         small_runner.set_desired(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]))  # z travel is +-3 mm
     np.testing.assert_array_equal(small_runner.stage.pose(), before["pose"])
     np.testing.assert_array_equal(small_runner.desired_pose, before["desired"])
     np.testing.assert_array_equal(small_runner.desired_image, before["image"])
     np.testing.assert_array_equal(small_runner.T_cD_desired, before["T"])
-    assert small_runner.photometric is before["photometric"]
+    assert small_runner.loop.photometric is before["photometric"]
     assert not small_runner.done
     rec = small_runner.step()
     assert rec is not None and rec.iteration == before["n"] and len(small_runner.records) == before["n"] + 1
@@ -321,13 +321,13 @@ def test_unusable_poses_are_refused_and_leave_the_trial_intact(small_runner):
     tilted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(3.0), 0.0])
     assert r.pose_problem(tilted) == ""
     for other in (replace(r.config, method="intensity"), replace(r.config, defocus_aware=False)):
-        assert "at most 1.5 px" in r.pose_problem(tilted, config=other)
+        assert "at most 1.5 px" in pose_problem(r.stage, r.loop.calibration, other.law, tilted)
     with pytest.raises(UnreachablePose, match="field of view"):
         r.reset(replace(r.config, start_offset=(0.0, 2.0e-3, 0.0, 0.0, 0.0, 0.0)))
     assert r.config == before[0] and np.array_equal(r.stage.pose(), before[1])
     assert np.array_equal(r.desired_pose, before[2])
     # the limit is in px of blur: a deeper depth of field accepts the same tilt
-    assert r.pose_problem(slanted, microscope=r.microscope, m_px_per_m=20e3) == ""
+    assert pose_problem(r.stage, replace(r.loop.calibration, m_px_per_m=20e3), r.config.law, slanted) == ""
 
 
 @pytest.mark.parametrize("desired_deg", [(1.0, 0.0), (0.0, -1.3)])
@@ -340,7 +340,7 @@ def test_a_tilted_target_is_reached_by_handing_z_to_intensity(desired_deg):
     assert runner.target_blur_px > 0.5
     list(runner.run())
     assert runner.converged, runner.stop_reason
-    assert runner._handed_over and runner.z_source == "intensity"
+    assert runner.loop.handover.handed_over and runner.z_source == "intensity"
     err = runner.summary()["final_error"]
     assert abs(err["z_um"]) < 0.2 and abs(err["x_um"]) < 0.2 and abs(err["y_um"]) < 0.2
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
@@ -368,7 +368,7 @@ def test_a_target_3_mm_off_the_pivot_is_not_shaken_by_the_focus_dither():
     response it converges (measured: 69 iterations)."""
     desired = (-3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0)
     runner = ServoRunner(scenario_config("paper-compare", desired=desired, seed=1))
-    assert runner.photometric.z_response_Lte is not None
+    assert runner.loop.photometric.z_response_Lte is not None
     list(runner.run())
     assert runner.converged, runner.stop_reason
     assert runner.iteration < 150
@@ -385,12 +385,12 @@ def test_scale_slope_of_G_matches_a_finite_difference_of_noiseless_renders():
     m = runner.microscope
     q = np.asarray(runner.desired_pose, float)
     grey = m._electrons_per_albedo() * m.config.sensor.grey_per_e
-    G = [runner.gradient.energy(grey * m.defocused_albedo(m.die_in_camera(q + dz * np.eye(6)[2])))
+    G = [runner.loop.gradient.energy(grey * m.defocused_albedo(m.die_in_camera(q + dz * np.eye(6)[2])))
          for dz in (1e-6, -1e-6)]
     truth = (G[0] - G[1]) / (2e-6 * 0.5 * (G[0] + G[1]))
     Z = m.config.optics.projection_distance_m
     assert -1.6 / Z < truth < -1.2 / Z
-    assert runner.focus_peak.scale_slope_per_m == pytest.approx(truth, rel=0.4)
+    assert runner.loop.peak.scale_slope_per_m == pytest.approx(truth, rel=0.4)
 
 
 def test_coarse_registration_drives_a_shift_the_blurred_law_misreads():
@@ -402,7 +402,7 @@ def test_coarse_registration_drives_a_shift_the_blurred_law_misreads():
     assert abs(first.v[1]) > 4e-3 and abs(first.v[0]) < 1e-3  # y near the 5 mm/s limit; x was driven at it
     assert runner.xy_source == "coarse registration"
     list(runner.run())
-    assert runner._coarse_done and runner.converged, runner.stop_reason
+    assert runner.loop.coarse.done and runner.converged, runner.stop_reason
     assert runner.xy_source == "intensity"
     err = runner.summary()["final_error"]
     assert abs(err["y_um"]) < 0.2 and abs(err["z_um"]) < 0.2, err
@@ -412,13 +412,10 @@ def test_no_z_response_where_the_stage_cannot_step_about_the_target(small_runner
     """At z = 3 mm, the stage's upper limit, there is no room above the target to measure the
     response: the law falls back on L_I's vz column."""
     r = small_runner
-    assert r._z_step_frames(12.8e-6) is not None
-    taught = r.desired_pose
-    try:
-        r.desired_pose = np.array([0.0, 0.0, 3e-3, 0.0, 0.0, 0.0])
-        assert r._z_step_frames(12.8e-6) is None
-    finally:
-        r.desired_pose = taught
+    here = r.stage.pose()
+    assert z_step_frames(r.loop.camera, r.stage, r.desired_pose, 12.8e-6, 2) is not None
+    assert z_step_frames(r.loop.camera, r.stage, np.array([0.0, 0.0, 3e-3, 0.0, 0.0, 0.0]), 12.8e-6, 2) is None
+    r.stage.move_to(here)
 
 
 # ----------------------------------------------------------------------------------------
@@ -458,7 +455,7 @@ def test_trial_config_validation(kwargs):
                                     dict(drift_min_um=-1.0), dict(drift_min_um=math.nan),
                                     dict(residual_ratio=1.0), dict(residual_ratio=math.inf)])
 def test_stop_rule_validation(kwargs):
-    from core.servo.loop import StopRule
+    from core.servo.stop import StopRule
 
     with pytest.raises(ValueError):
         StopRule(**kwargs)
@@ -469,15 +466,15 @@ def test_the_wide_focus_dither_needs_the_refinement_phase():
     runner keeps the dither at 0.016 px (0.4 µm at the default m)."""
     from dataclasses import replace
 
-    from core.servo.loop import StopRule
+    from core.servo.stop import StopRule
 
     assert StopRule().focus_dither_px == 0.128
     assert StopRule(refine_iterations=0).focus_dither_px == 0.016
     assert StopRule(refine_iterations=0, dither_px=0.01).focus_dither_px == 0.01
     cfg = scenario_config("paper-compare", max_iterations=1)
-    assert ServoRunner(cfg).focus_peak.dither_m == pytest.approx(3.2e-6)
+    assert ServoRunner(cfg).loop.peak.dither_m == pytest.approx(3.2e-6)
     unrefined = replace(cfg, stop=replace(cfg.stop, refine_iterations=0))
-    assert ServoRunner(unrefined).focus_peak.dither_m == pytest.approx(0.4e-6)
+    assert ServoRunner(unrefined).loop.peak.dither_m == pytest.approx(0.4e-6)
 
 
 def test_trial_config_start_is_desired_plus_offset():
@@ -492,16 +489,16 @@ def test_hybrid_converges_to_an_off_home_target_from_the_wrong_focus_side_prior(
     """Target 1.5 mm up (the focus is set there, as in the paper), start 1 mm below it: the
     start is below focus although the stage is above its mid-travel, so the side prior is
     wrong and the focus-side tracker must flip it."""
-    from core.servo.loop import ServoRunner
     from core.studies.scenarios import offsets_from_um_deg, scenario_config
+    from core.trial import ServoRunner
 
     runner = ServoRunner(scenario_config("paper-compare", desired=offsets_from_um_deg((0, 0, 1500, 0, 0, 0)),
                                          start_offset=offsets_from_um_deg((0, 0, -1000, 0, 0, 2))))
-    assert runner.focus_side.side == 1.0  # the prior: stage z >= 0 means above focus
+    assert runner.loop.side.side == 1.0  # the prior: stage z >= 0 means above focus
     list(runner.run())
     summary = runner.summary()
     assert summary["converged"], summary["stop_reason"]
-    assert runner.focus_side.flips >= 1
+    assert runner.loop.side.flips >= 1
     err = summary["final_error"]
     assert abs(err["z_um"]) < 0.5 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
     assert abs(err["rz_deg"]) < 0.003
@@ -513,7 +510,7 @@ def test_hybrid_converges_with_a_deeper_depth_of_field():
     converges, within the paper's 0.17 µm x 2."""
     runner = ServoRunner(scenario_config("paper-compare", defocus_px_per_m=20e3))
     assert runner.microscope.config.optics.defocus_px_per_m == 20e3
-    assert runner.focus_peak.dither_m == pytest.approx(3.2e-6)  # the cap: 0.128 px would be 6.4 µm
+    assert runner.loop.peak.dither_m == pytest.approx(3.2e-6)  # the cap: 0.128 px would be 6.4 µm
     list(runner.run())
     summary = runner.summary()
     assert summary["converged"], summary["stop_reason"]
@@ -531,7 +528,7 @@ def test_hybrid_converges_with_a_far_perspective_centre():
     config = scenario_config("paper-compare", defocus_px_per_m=6.5e3, projection_distance_m=0.6)
     runner = ServoRunner(config)
     assert runner.microscope.config.optics.projection_distance_m == 0.6
-    assert runner.focus_peak.dither_m == pytest.approx(19.2e-6)  # 0.128 px would be 19.7 µm
+    assert runner.loop.peak.dither_m == pytest.approx(19.2e-6)  # 0.128 px would be 19.7 µm
     list(runner.run())
     summary = runner.summary()
     assert summary["converged"], summary["stop_reason"]
@@ -544,8 +541,8 @@ def test_a_new_projection_distance_gives_a_new_microscope_on_the_same_die(small_
     small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
     m = small_runner.microscope
     assert m.die is die and m.config.optics.projection_distance_m == 0.3
-    assert m.focus_depth_m == pytest.approx(0.3) and small_runner.intrinsics.depth_m == pytest.approx(0.3)
-    assert small_runner.focus_peak.dither_m == pytest.approx(min(0.128 / 40e3, 9.6e-6))
+    assert m.focus_depth_m == pytest.approx(0.3) and small_runner.loop.calibration.intrinsics.depth_m == pytest.approx(0.3)
+    assert small_runner.loop.peak.dither_m == pytest.approx(min(0.128 / 40e3, 9.6e-6))
     assert small_runner.step() is not None
 
 
@@ -553,13 +550,13 @@ def test_focus_samples_need_alignment_only_on_the_axes_the_image_resolves():
     deg = math.pi / 180
     none, rx = np.zeros(6, bool), np.array([False, False, False, True, False, False])
     tilt = np.array([0.0, 0.0, 0.0, 0.02 * deg, 0.0, 0.0])
-    assert not ServoRunner._aligned(tilt, none)  # a resolved 0.02° tilt would bias G
-    assert ServoRunner._aligned(tilt, rx)  # rx is below the image's resolution: not judged
-    assert not ServoRunner._aligned(tilt + np.array([2e-6, 0, 0, 0, 0, 0]), rx)
-    assert ServoRunner._aligned(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]), none)  # z is G's, not intensity's
-    assert ServoRunner._aligned(np.array([0.5e-6, -0.5e-6, 0.0, 0.005 * deg, 0.0, -0.005 * deg]), none)
-    assert ServoRunner._aligned(tilt, none, tilt_rad=0.028 * deg)  # within a wider tilt tolerance
-    assert not ServoRunner._aligned(np.array([0, 0, 0, 0, 0, 0.02 * deg]), none, tilt_rad=0.028 * deg)  # rz keeps 0.01°
+    assert not aligned(tilt, none)  # a resolved 0.02° tilt would bias G
+    assert aligned(tilt, rx)  # rx is below the image's resolution: not judged
+    assert not aligned(tilt + np.array([2e-6, 0, 0, 0, 0, 0]), rx)
+    assert aligned(np.array([0.0, 0.0, 5e-3, 0.0, 0.0, 0.0]), none)  # z is G's, not intensity's
+    assert aligned(np.array([0.5e-6, -0.5e-6, 0.0, 0.005 * deg, 0.0, -0.005 * deg]), none)
+    assert aligned(tilt, none, tilt_rad=0.028 * deg)  # within a wider tilt tolerance
+    assert not aligned(np.array([0, 0, 0, 0, 0, 0.02 * deg]), none, tilt_rad=0.028 * deg)  # rz keeps 0.01°
 
 
 def test_the_tilt_tolerance_keeps_the_depth_spread_to_a_quarter_of_the_dither(small_runner):
@@ -570,17 +567,17 @@ def test_the_tilt_tolerance_keeps_the_depth_spread_to_a_quarter_of_the_dither(sm
 
     o = small_runner.microscope.config.optics
     h = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
-    theta = small_runner.aligned_tilt_rad()
-    assert theta * h == pytest.approx(0.25 * small_runner.focus_peak.dither_m)
+    theta = small_runner.loop.aligned_tilt_rad()
+    assert theta * h == pytest.approx(0.25 * small_runner.loop.peak.dither_m)
     assert theta == pytest.approx(0.057 * math.pi / 180, rel=0.01)
     small_runner.reset(replace(small_runner.config, defocus_px_per_m=10e3))
-    assert small_runner.aligned_tilt_rad() == pytest.approx(theta)
+    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(theta)
     small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
-    assert small_runner.aligned_tilt_rad() == pytest.approx(3 * theta)
+    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(3 * theta)
     unrefined = replace(small_runner.config, defocus_px_per_m=40e3, projection_distance_m=0.1,
                         stop=replace(small_runner.config.stop, refine_iterations=0))
     small_runner.reset(unrefined)  # the narrow dither, 0.4 µm, would give 0.0072°: below the floor
-    assert small_runner.aligned_tilt_rad() == pytest.approx(0.01 * math.pi / 180)
+    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(0.01 * math.pi / 180)
 
 
 def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
@@ -606,10 +603,10 @@ def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
         tilt, z, runner = _final_tilt_and_z(cfg)
         assert runner.refining_since is not None
         assert runner.iteration - runner.refining_since >= cfg.stop.refine_iterations
-        assert runner.law.gains.lam == pytest.approx(cfg.gains.lam * cfg.stop.refine_gain)
+        assert runner.loop.law.gains.lam == pytest.approx(cfg.gains.lam * cfg.stop.refine_gain)
         refined.append((tilt, z))
         tilt0, z0, runner0 = _final_tilt_and_z(replace(cfg, stop=replace(cfg.stop, refine_iterations=0)))
-        assert runner0.refining_since is None and runner0.law.gains.lam == cfg.gains.lam
+        assert runner0.refining_since is None and runner0.loop.law.gains.lam == cfg.gains.lam
         assert runner0.iteration < runner.iteration
         unrefined.append((tilt0, z0))
     (tilt, z), (tilt0, z0) = np.mean(refined, axis=0), np.mean(unrefined, axis=0)
@@ -620,11 +617,7 @@ def test_features_on_the_second_core_change_nothing(compare_trial):
     """The focus-peak fit and e_I, L^T e run on a worker thread: the trial must be the same,
     record for record, as with every call made serially."""
     _, threaded = compare_trial
-    assert use_second_core(False) is True
-    try:
-        serial = list(ServoRunner(scenario_config("paper-compare")).run())
-    finally:
-        assert use_second_core(True) is False
+    serial = list(ServoRunner(scenario_config("paper-compare"), one_core=True).run())
     assert len(serial) == len(threaded)
     for a, b in zip(serial, threaded):
         assert (a.v, a.error_um_deg, a.eI_per_pixel, a.G_per_pixel) == (b.v, b.error_um_deg, b.eI_per_pixel, b.G_per_pixel)
@@ -637,10 +630,10 @@ def test_the_intensity_error_is_against_the_reference_of_its_own_iteration():
     runner = ServoRunner(scenario_config("paper-compare", max_iterations=20))
     rebuilds = 0
     while not runner.done:
-        version = runner.photometric.reference_version
+        version = runner.loop.photometric.reference_version
         rec = runner.step()
-        rebuilds += runner.photometric.reference_version != version
-        e = runner.photometric.error(runner.last_image)
+        rebuilds += runner.loop.photometric.reference_version != version
+        e = runner.loop.photometric.error(runner.last_image)
         assert rec.eI_per_pixel == pytest.approx(float(e @ e) / e.size, rel=1e-6)
     assert rebuilds >= 5  # the approach from 2 mm defocus rebuilds the reference often
 
@@ -664,14 +657,14 @@ def test_sub_resolution_steps_accumulate_in_the_setpoint(small_runner):
     r = small_runner
     res = np.asarray(r.stage.limits.resolution)
     q0 = r.stage.pose()
-    r._setpoint = None
+    r.loop._setpoint = None
     for _ in range(4):
-        base = r._command_base(r.stage.pose())
-        r._setpoint = base + np.array([0, 0, 0, 0, 0, 0.3 * res[5]])
-        r.stage.move_to(r._setpoint)
+        base = r.loop._command_base(r.stage.pose())
+        r.loop._setpoint = base + np.array([0, 0, 0, 0, 0, 0.3 * res[5]])
+        r.stage.move_to(r.loop._setpoint)
     assert r.stage.pose()[5] - q0[5] == pytest.approx(res[5], abs=1e-12)  # 1.2 µrad → one step
     r.stage.move_to(q0 + np.array([5 * res[0], 0, 0, 0, 0, 0]))  # moved by something else
-    assert np.array_equal(r._command_base(r.stage.pose()), r.stage.pose())
+    assert np.array_equal(r.loop._command_base(r.stage.pose()), r.stage.pose())
 
 
 @pytest.mark.parametrize("compensated", [True, False])
@@ -684,7 +677,7 @@ def test_a_biased_fixed_point_is_not_called_converged(compensated):
         assert runner.converged and 0.8 < runner.residual_ratio < 1.1
     else:
         assert not runner.converged and runner.stop_reason.startswith("stalled: the steps settled")
-        ratio = runner._residual_ratio(runner.records[-1].eI_per_pixel)
+        ratio = runner.loop._residual_ratio(runner.records[-1].eI_per_pixel)
         assert f"{ratio:.1f}x what the sensor noise explains" in runner.stop_reason and ratio > 1.25
 
 
@@ -704,7 +697,7 @@ def test_the_focus_wobble_term_reads_a_tilt_the_image_scale_does_not(far_runner,
     wobble term (L = L_I + offset B, e less the offset's own blur) within 20 % of the truth
     and ry within 0.002 deg of 0; from L_I alone far off."""
     r = far_runner
-    p = r.photometric
+    p = r.loop.photometric
     q = np.asarray(r.desired_pose, float) + np.array([0, 0, dz_um * 1e-6, np.deg2rad(rx_deg), 0, 0])
     image = np.mean(r.microscope.render_frames(q, 4), axis=0).astype(np.float32)
     e = p.error(image)

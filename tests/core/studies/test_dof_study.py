@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.servo.loop import UM
 from core.studies import dof_study as D
-from hvslab.studies import parse_microscope
+from core.units import UM
 from hvslab.cli import main
+from hvslab.studies import parse_microscope
 
 
 def test_parse_microscope_reads_px_per_mm_and_mm():

@@ -18,10 +18,12 @@ import pytest
 from scipy.signal import find_peaks
 
 from core.hardware.sample import procedural_die
-from core.servo.loop import IterationRecord, TrialConfig, build_microscope
+from core.servo.config import TrialConfig
+from core.servo.record import IterationRecord
 from core.studies import reproduce as R
-from hvslab.studies import add_reproduce_parser, cmd_reproduce
 from core.studies.scenarios import z_sweep
+from core.trial import build_microscope
+from hvslab.studies import add_reproduce_parser, cmd_reproduce
 
 CI_BUDGET_S = 120.0
 TRIALS = ("paper-6dof", "compare-intensity", "compare-hybrid", "light-hybrid", "heavy-blur-intensity",

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.servo.loop import POSE_UNITS
 from core.studies import sweep as S
+from core.units import POSE_UNITS
 from hvslab.cli import main as hvslab_main
 from hvslab.studies import add_sweep_parser, cmd_sweep
 

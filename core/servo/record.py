@@ -1,0 +1,46 @@
+"""One servo iteration as it is recorded (CSV/Parquet columns in :attr:`IterationRecord.FIELDS`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass
+class IterationRecord:
+    """One iteration. Velocities in m/s, rad/s; pose error in µm and degrees (camera frame)."""
+
+    iteration: int
+    v: tuple[float, ...]
+    error_um_deg: tuple[float, ...]
+    eI_per_pixel: float
+    """sum(e_I^2) / N, grey^2."""
+    eG_per_pixel: float
+    """|e_G| per pixel, grey^2 / px^2."""
+    G_per_pixel: float
+    sigma_px: float
+    focus_side: float
+    light_level: float
+    render_ms: float
+    features_ms: float
+    control_ms: float
+    pose: tuple[float, ...]
+
+    FIELDS = ("iteration", "vx", "vy", "vz", "wx", "wy", "wz", "x_um", "y_um", "z_um", "rx_deg", "ry_deg",
+              "rz_deg", "eI_per_pixel", "eG_per_pixel", "G_per_pixel", "sigma_px", "focus_side", "light_level",
+              "render_ms", "features_ms", "control_ms", "q_x", "q_y", "q_z", "q_rx", "q_ry", "q_rz")
+
+    def row(self) -> list[float]:
+        return [self.iteration, *self.v, *self.error_um_deg, self.eI_per_pixel, self.eG_per_pixel,
+                self.G_per_pixel, self.sigma_px, self.focus_side, self.light_level, self.render_ms,
+                self.features_ms, self.control_ms, *self.pose]
+
+    @classmethod
+    def from_row(cls, values) -> IterationRecord:
+        """The record :meth:`row` wrote (values in FIELDS order, numbers or their text)."""
+        v = [float(x) for x in values]
+        if len(v) != len(cls.FIELDS):
+            raise ValueError(f"a record has {len(cls.FIELDS)} values, not {len(v)}")
+        if not (math.isfinite(v[0]) and v[0] >= 0 and v[0] == int(v[0])):
+            raise ValueError(f"the iteration must be a whole number >= 0, not {values[0]!r}")
+        return cls(int(v[0]), tuple(v[1:7]), tuple(v[7:13]), *v[13:22], tuple(v[22:28]))

@@ -1,0 +1,66 @@
+"""The hybrid's z strategy: eq. 28 from G far from focus, the focus-peak fit with its dither near it."""
+
+from __future__ import annotations
+
+from core.servo.features import GradientEnergyFeature, GradientEnergyMeasurement
+from core.servo.laws.base import Gains, ZCommand
+from core.servo.stop import StopRule, ZStatus
+from core.servo.zdrive.peak import FocusPeak
+from core.servo.zdrive.side import FocusSide
+
+
+class FocusDrive:
+    """Chooses z's target each iteration (a :class:`ZCommand`) and says when z is done.
+
+    Far from focus z follows e_G / L_G (eq. 28), its step held to a probe until the side of
+    focus is known (:class:`FocusSide`). Near focus L_G vanishes (eq. 21 at sigma = 0); once
+    the focus-peak fit is sure enough (``peak_std_px`` of blur) it places the peak, and z
+    steps onto it with an alternating dither that keeps sampling both sides.
+    """
+
+    def __init__(self, gradient: GradientEnergyFeature, peak: FocusPeak, side: FocusSide, rule: StopRule):
+        self.gradient, self.peak, self.side, self.rule = gradient, peak, side, rule
+        self.z_peak: float | None = None
+        """The fitted focus (m, focus coordinate) while it drives z, else None."""
+        self.z_std = 0.0
+        """Std (m) of z's current estimate: the fit's, or G's noise as blur."""
+        self.predicted_dG = 0.0
+        """L_G dz of the last step, which :class:`FocusSide` checks G's answer against."""
+
+    @property
+    def source(self) -> str:
+        return "focus peak" if self.z_peak is not None else "G"
+
+    def release(self) -> None:
+        """z is driven by something else this iteration (the tilted-target hand-over)."""
+        self.z_peak = None
+
+    def command(self, fit, meas: GradientEnergyMeasurement, noise_G: float, focus_h: float, iteration: int,
+                gains: Gains) -> ZCommand:
+        """z's target from ``meas`` (eqs. 18-21) or the focus-peak ``fit`` (:meth:`FocusPeak.fit`)."""
+        peak = FocusPeak.with_std(fit, noise_G)
+        m, step = self.gradient.m, gains.lam_z * gains.dt_s
+        self.z_peak = None
+        dither = self.peak.dither_m * (1 if iteration % 2 else -1)
+        if peak is not None and peak[1] * m < self.rule.peak_std_px:
+            self.z_peak, self.z_std = peak[0], peak[1]
+            offset = focus_h - peak[0] - dither
+            return ZCommand(offset, step * max(abs(offset), meas.distance_m), focus_h - peak[0])
+        offset = meas.e_G / meas.L_G if meas.L_G != 0 else 0.0
+        self.z_std = self.gradient.model.sigma_from_ratio(1.0 - noise_G / self.gradient.G_desired) / m
+        limit = self.side.step_limit(step * meas.distance_m)
+        if meas.L_G == 0:
+            # At G = G* (sigma = 0) e_G / L_G would stop z wherever it is; the dither keeps
+            # sampling both sides until the fit can place the peak.
+            offset -= dither
+            limit = max(limit, 2 * step * self.peak.dither_m)
+        return ZCommand(offset, limit)
+
+    def status(self, focus_h: float) -> ZStatus:
+        """z is done once the fit is full, sure (``peak_converged_std_px``) and the stage
+        (at focus coordinate ``focus_h``) sits on its peak within the dither and the noise."""
+        rule = self.rule
+        done = (self.z_peak is not None and self.peak.full
+                and self.z_std * self.gradient.m <= rule.peak_converged_std_px
+                and abs(focus_h - self.z_peak) <= self.peak.dither_m + rule.noise_sigmas * self.z_std)
+        return ZStatus(done, self.z_peak is not None)

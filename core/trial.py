@@ -1,0 +1,274 @@
+"""A servo trial on the simulated rig: the simulated microscope and hexapod behind the loop's
+protocols, an ideal calibration read off the simulator, and the simulator's truth for reports.
+
+:class:`ServoRunner` is what the CLI, the studies and the web lab drive; the servo itself is
+:class:`core.servo.loop.ServoLoop`, which sees only the Camera, Stage and Calibration seams.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import Executor, ThreadPoolExecutor
+from dataclasses import asdict, replace
+from typing import Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.geometry import rotvec_from_rotation
+from core.hardware.microscope import (
+    MicroscopeConfig,
+    Optics,
+    Sensor,
+    SimulatedMicroscope,
+    StageCamera,
+)
+from core.hardware.sample import Die, procedural_die
+from core.hardware.stage import SimulatedHexapod
+from core.servo.calibration import Calibration, SensorNoise
+from core.servo.config import TrialConfig
+from core.servo.loop import ServoLoop
+from core.servo.record import IterationRecord
+from core.servo.targets import UnusablePose, pose_problem
+from core.units import DEG, UM
+
+Array = NDArray[np.float64]
+
+
+def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
+    """The simulated microscope a trial's configuration describes (the procedural die by default)."""
+    die = die if die is not None else procedural_die()
+    optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px,
+                     defocus_px_per_m=config.defocus_px_per_m, per_pixel_small_blur=config.focus_wobble)
+    if config.projection_distance_m is not None:
+        optics = replace(optics, projection_distance_m=config.projection_distance_m)
+    mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
+                          light_level=config.light_level, seed=config.seed)
+    return SimulatedMicroscope(die, mc)
+
+
+def ideal_calibration(microscope: SimulatedMicroscope, m_px_per_m: float | None = None) -> Calibration:
+    """The calibration a perfect calibration of the simulated rig would give (its true values)."""
+    o, s = microscope.config.optics, microscope.config.sensor
+    spec = microscope.die.spec
+    return Calibration(
+        camera=microscope.camera_model, depth_m=microscope.focus_depth_m, object_pixel_m=o.pixel_m,
+        projection_distance_m=o.projection_distance_m, T_cF=microscope.T_cF, T_PD=microscope.T_PD,
+        sample_size_m=(spec.width_m, spec.height_m),
+        m_px_per_m=o.defocus_px_per_m if m_px_per_m is None else m_px_per_m,
+        noise=SensorNoise(s.grey_per_e, s.read_noise_e, microscope.noise_scale))
+
+
+class SimulatedObserver:
+    """The simulator's truth: the die's true pose error, for reports only."""
+
+    def __init__(self, microscope: SimulatedMicroscope):
+        self.microscope = microscope
+        self.T_cD_desired = np.eye(4)
+
+    def taught(self, desired_pose: Array) -> None:
+        self.T_cD_desired = self.microscope.die_in_camera(desired_pose)
+
+    def pose_error(self, q: Array) -> Array:
+        """True pose error of the die, camera frame: (x, y, z) µm and rotation vector in degrees."""
+        T = self.microscope.die_in_camera(q)
+        dt = T[:3, 3] - self.T_cD_desired[:3, 3]
+        dr = rotvec_from_rotation(T[:3, :3] @ self.T_cD_desired[:3, :3].T)
+        return np.concatenate([dt / UM, dr / DEG])
+
+    def sample_position(self, q: Array) -> Array:
+        return self.microscope.die_in_camera(q)[:3, 3].copy()
+
+    @property
+    def light_level(self) -> float:
+        return self.microscope.light_level
+
+
+class ServoRunner:
+    """One trial on the simulated rig; ``step()`` performs one iteration and returns its record.
+
+    Between iterations the desired pose, the gains, the light level and the noise may change
+    (the web lab drives it this way). ``one_core`` runs the loop's side work inline instead of
+    on a worker thread (results are the same either way).
+    """
+
+    def __init__(self, config: TrialConfig, die: Die | None = None, microscope: SimulatedMicroscope | None = None,
+                 one_core: bool = False):
+        self.microscope = microscope if microscope is not None else build_microscope(config, die)
+        self.stage = SimulatedHexapod()
+        self.microscope.pivot_m = np.asarray(self.stage.pivot, float)
+        self._side_work: Executor | None = None if one_core else ThreadPoolExecutor(1, "hvslab-features")
+        self.config = config
+        self.reset(config)
+
+    def close(self) -> None:
+        """Stop the side-work thread (also done when the runner is garbage-collected)."""
+        if isinstance(self._side_work, ThreadPoolExecutor):
+            self._side_work.shutdown(wait=False)
+
+    # -- set-up -------------------------------------------------------------------------
+    def reset(self, config: TrialConfig | None = None) -> None:
+        """Start a new trial: teach the desired pose, then move to the start pose."""
+        config = config or self.config
+        m = self.microscope
+        d = config.projection_distance_m
+        if d is not None and m.config.optics.projection_distance_m != d:
+            # The camera's pose and intrinsics follow from it: a new microscope on the same die.
+            optics = replace(m.config.optics, projection_distance_m=d)
+            m = SimulatedMicroscope(m.die, replace(m.config, optics=optics), pivot_m=m.pivot_m)
+        calibration = ideal_calibration(m, config.defocus_px_per_m)
+        for pose, role in ((np.asarray(config.desired, float), "desired"), (config.start, "start")):
+            why = pose_problem(self.stage, calibration, config.law, pose, role)
+            if why:
+                raise UnusablePose(pose, why)
+        self.config, self.microscope = config, m
+        if m.config.optics.defocus_px_per_m != config.defocus_px_per_m:
+            m.config = replace(m.config, optics=replace(m.config.optics, defocus_px_per_m=config.defocus_px_per_m))
+        m.noise_scale = config.noise
+        m.light_level = config.light_level
+        m.reseed(config.seed)
+        self.observer = SimulatedObserver(m)
+        self.loop = ServoLoop(StageCamera(m, self.stage), self.stage, ideal_calibration(m), config.law, config.stop,
+                              config.max_iterations, self.observer, self._side_work)
+        self.stage.move_to(np.asarray(config.desired, float))
+        self._teach_here()
+        self.stage.move_to(config.start)
+        self.loop.start()
+
+    def _teach_here(self) -> None:
+        """The paper's teaching: focus the microscope at the stage's pose, then grab I* there."""
+        self.microscope.focus_at(self.stage.pose())
+        self.loop.calibration = ideal_calibration(self.microscope)
+        self.loop.teach()
+
+    def pose_problem(self, pose: Array, role: str = "desired") -> str:
+        """Why ``pose`` (m, rad) cannot be this trial's ``role`` pose, or ""."""
+        return pose_problem(self.stage, self.loop.calibration, self.config.law, np.asarray(pose, float), role)
+
+    def set_desired(self, pose: Array) -> None:
+        """Teach a new desired pose mid-trial: visit it, grab the desired image, come back (m, rad)."""
+        pose = np.asarray(pose, float)
+        why = self.pose_problem(pose, "desired")
+        if why:
+            raise UnusablePose(pose, why)
+        here = self.stage.pose()
+        self.stage.move_to(pose)
+        self._teach_here()
+        self.stage.move_to(here)
+
+    def set_gains(self, gains) -> None:
+        self.loop.set_gains(gains)
+
+    def set_light(self, level: float) -> None:
+        if not (math.isfinite(level) and level > 0):
+            raise ValueError("light level must be a finite number > 0")
+        changed = float(level) != self.microscope.light_level
+        self.microscope.light_level = float(level)
+        self.loop.light_changed(changed)
+
+    def set_noise(self, scale: float) -> None:
+        """The simulated sensor's noise scale (1 = data sheet); the calibration's noise model follows."""
+        if not (math.isfinite(scale) and scale >= 0):
+            raise ValueError("noise scale must be a finite number >= 0")
+        self.microscope.noise_scale = float(scale)
+        self.loop.calibration = self.loop.calibration.with_noise_scale(scale)
+
+    # -- running ------------------------------------------------------------------------
+    def step(self) -> IterationRecord | None:
+        """One iteration, after the scenario's light steps due at it."""
+        if self.loop.done:
+            return None
+        for it, level in self.config.light_steps:
+            if it == self.loop.iteration:
+                self.set_light(level)
+        return self.loop.step()
+
+    def run(self) -> Iterator[IterationRecord]:
+        while not self.done:
+            rec = self.step()
+            if rec is not None:
+                yield rec
+
+    def pose_error(self) -> Array:
+        """True pose error of the die now, camera frame: (x, y, z) µm and rotation vector in degrees."""
+        return self.observer.pose_error(self.stage.pose())
+
+    def summary(self) -> dict:
+        keys = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
+        return {
+            "converged": self.converged,
+            "iterations": self.iteration,
+            "stop_reason": self.stop_reason,
+            "method": self.config.method,
+            "scenario": self.config.scenario,
+            "final_error": dict(zip(keys, (float(v) for v in self.pose_error()))),
+            "gains": asdict(self.gains),
+        }
+
+    # -- the loop's state, as the lab and the reports read it ---------------------------
+    @property
+    def records(self) -> list[IterationRecord]:
+        return self.loop.records
+
+    @property
+    def iteration(self) -> int:
+        return self.loop.iteration
+
+    @property
+    def done(self) -> bool:
+        return self.loop.done
+
+    @property
+    def stop_reason(self) -> str | None:
+        return self.loop.stop_reason
+
+    @property
+    def converged(self) -> bool:
+        return self.loop.converged
+
+    @property
+    def gains(self):
+        return self.loop.gains
+
+    @property
+    def last_image(self) -> NDArray[np.uint8] | None:
+        return self.loop.last_image
+
+    @property
+    def desired_image(self) -> NDArray[np.float32]:
+        return self.loop.reference.image
+
+    @property
+    def desired_pose(self) -> Array:
+        return self.loop.reference.pose
+
+    @property
+    def T_cD_desired(self) -> Array:
+        return self.observer.T_cD_desired
+
+    @property
+    def trajectory(self) -> list[Array]:
+        return self.loop.trajectory
+
+    @property
+    def refining_since(self) -> int | None:
+        return self.loop.stop.refining_since
+
+    @property
+    def residual_ratio(self) -> float | None:
+        return self.loop.residual_ratio
+
+    @property
+    def z_source(self) -> str:
+        return self.loop.z_source
+
+    @property
+    def xy_source(self) -> str:
+        return self.loop.xy_source
+
+    @property
+    def target_blur_px(self) -> float:
+        return self.loop.reference.target_blur_px
+
+    def error_image(self) -> NDArray[np.float32] | None:
+        return self.loop.error_image()
