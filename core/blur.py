@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 DOWNSAMPLED_MIN_SIGMA_PX = 2.5
 """Large blurs run on an image area-downsampled by the power of two f that keeps sigma / f at
 least this: the bilinear upsampling then moves no pixel by more than ~0.5 % of the image's
-range as the scene shifts against the downsampling grid (at 1.25 px it was ~3 %)."""
+range as the scene shifts against the downsampling grid."""
 
 
 def gaussian_blur(image: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:

@@ -33,23 +33,26 @@ class Optics:
 
     width_px: int = 659
     height_px: int = 494
+    """Image size: the paper's 659 x 494 px (Sec. IV-A)."""
     pixel_m: float = 5e-6
-    """Object-space pixel size at the focal plane (the FOV is 3.3 mm x 2.5 mm)."""
+    """Object-space pixel size at the focal plane (the FOV is 3.3 mm x 2.5 mm); assumption."""
     projection_distance_m: float = 0.1
-    """Projection centre to focal plane: the effective working distance of the perspective model."""
+    """Projection centre to focal plane: the effective working distance of the perspective model
+    (eq. 8's depth Z); assumption."""
     defocus_px_per_m: float = 40e3
-    """m of eq. 15: blur sigma grows by 0.04 px per µm of defocus."""
+    """m of eq. 15: blur sigma grows by 0.04 px per µm of defocus; assumption (the paper gives no value)."""
     focus_offset_m: float = 0.0
     """Focal plane height above the die's top face at stage home (metres, along z_F)."""
     sigma_optics_px: float = 0.6
+    """In-focus optical blur (px, diffraction and pixel aperture), added in quadrature to eq. 15's; assumption."""
     per_pixel_small_blur: bool = False
     """Blur every pixel by its own variance below 0.7 px whenever the blur varies, however
     slightly (:meth:`SimulatedMicroscope._small_blur`), instead of one mean blur where that
-    changes no pixel by more than :data:`UNEVEN_BLUR_TOLERANCE_GREY`: slower (~0.5 ms a frame
-    alone, ~2 ms within the servo's two threads), but over 300k pixels a sub-grey blur
-    gradient still tells a tilt, which the focus wobble reads (``TrialConfig.focus_wobble``)."""
+    changes no pixel by more than :data:`UNEVEN_BLUR_TOLERANCE_GREY`: slower, but over 300k
+    pixels a sub-grey blur gradient still tells a tilt, which the focus wobble reads
+    (``TrialConfig.focus_wobble``)."""
     background_albedo: float = 0.12
-    """Reflectance of what surrounds the die (the anodised top plate)."""
+    """Reflectance of what surrounds the die (the anodised top plate); assumption."""
 
     @property
     def px(self) -> float:
@@ -67,9 +70,11 @@ class Sensor:
     """Basler acA1600-60gm-like sensor (e2v EV76C570, EMVA 1288 data sheet order of magnitude)."""
 
     full_well_e: float = 10_500.0
+    """Full well (electrons): order of magnitude of the Basler acA1600-60gm's EMVA 1288 data sheet."""
     read_noise_e: float = 11.0
+    """Read noise (electrons rms): order of magnitude of the same data sheet."""
     exposure_fill: float = 0.8
-    """Fraction of the full well reached by albedo 1 at light level 1."""
+    """Fraction of the full well reached by albedo 1 at light level 1; assumption."""
     noise_scale: float = 1.0
     """1 = the data-sheet noise, 0 = noiseless images."""
 
@@ -130,7 +135,8 @@ class SimulatedMicroscope:
     """Renders the die carried by the stage: pose in, 8-bit grey image out.
 
     Implements :class:`Camera` (through :meth:`grab`, given a pose source) and
-    :class:`Illuminator`. It knows nothing of control.
+    :class:`Illuminator`. It knows nothing of control. ``pivot_m`` is the stage's pivot
+    (m, in F), by default the top face of the paper's 0.5 mm die.
     """
 
     def __init__(self, die: Die, config: MicroscopeConfig = MicroscopeConfig(), pivot_m=(0.0, 0.0, 0.5e-3)):
@@ -291,8 +297,8 @@ class SimulatedMicroscope:
         view's edge at full resolution, blurred (:func:`core.blur.gaussian_blurs`) and
         cropped. From there on it is warped on a grid a quarter of the blur's downsampling
         factor f fine, from the texture's mip level of that pitch, area-downsampled to f,
-        blurred there and upsampled onto the view: ten times cheaper at 2 mm of defocus, and
-        closer to the exact Gaussian than the full-resolution path (which averages no texels).
+        blurred there and upsampled onto the view: much cheaper at large defocus, and closer
+        to the exact Gaussian than the full-resolution path (which averages no texels).
         """
         mip = [self._mips is not None and s >= MIP_MIN_SIGMA_PX for s in sigmas_px]
         direct = [s for s, use_mip in zip(sigmas_px, mip) if not use_mip]

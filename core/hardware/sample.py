@@ -34,6 +34,7 @@ SRAM cells, standard-cell rows, metal fill and power meshes; alignment crosses w
 vernier combs; text labels; band-limited grain at the texel scale and a smooth mm-scale
 shading.  The floorplan is drawn (in micrometres) from its own random stream, so the same
 seed gives the same layout at any ``texel_m``; only the fine detail changes with resolution.
+All feature sizes and albedos are assumptions, chosen to look chip-like.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ __all__ = [
     "die_mesh",
 ]
 
-ALBEDO_MIN = 0.05
+ALBEDO_MIN = 0.05  # reflectance range of every texture; assumption
 ALBEDO_MAX = 0.95
 _MIN_IMAGE_PX = 64
 _MAX_TEXELS = 100_000_000  # 400 MB of float32: refuse anything bigger
@@ -72,6 +73,9 @@ FloatArray = NDArray[np.float32]
 @dataclass(frozen=True)
 class DieSpec:
     """Physical description of a die (all lengths in metres).
+
+    The default 10 mm x 5 mm x 0.5 mm is the paper's microchip (Sec. IV-A); the default
+    ``texel_m`` (2.5 µm, two texels per 5 µm object pixel) is an assumption.
 
     Attributes:
         width_m: extent along the die-frame x axis (long side), metres.
@@ -206,8 +210,8 @@ class Die:
 
 _STREAM_LAYOUT, _STREAM_DETAIL, _STREAM_GRAIN = 1, 2, 3
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
-_METAL = 0.86  # bright top metal
-_DIELECTRIC = 0.16  # dark field between blocks
+_METAL = 0.86  # albedo of bright top metal; assumption
+_DIELECTRIC = 0.16  # albedo of the dark field between blocks; assumption
 
 
 @dataclass
@@ -253,7 +257,7 @@ def _put_text(img, text, org, fs, ink, thick):
     roi += m * (ink - roi)
 
 
-_PAD_RING_UM = 330.0  # scribe + seal ring + pads + IO cells, from each die edge
+_PAD_RING_UM = 330.0  # scribe + seal ring + pads + IO cells, from each die edge; assumption
 _BLOCK_MIN_UM, _BLOCK_MAX_UM = 500.0, 3000.0
 _LEVEL_MIN, _LEVEL_MAX, _LEVEL_CONTRAST = 0.16, 0.84, 0.22
 

@@ -13,7 +13,8 @@ joints) sized like a SmarPod 70.42.  The real SmarPod uses piezo stick-slip posi
 but the model only needs a well-conditioned parallel mechanism with a bounded workspace
 that contains the Table I travel box of Cui et al. (ICRA 2015).
 
-Default geometry (see :data:`BASE_RADIUS` and friends):
+Default geometry (see :data:`BASE_RADIUS` and friends; assumption: values sized like a
+SmarPod 70.42):
 
 * base joints on a circle of radius 45 mm at z = -40 mm, in three pairs centred at
   90, 210 and 330 degrees, +-15 degrees about each pair centre;
@@ -24,12 +25,8 @@ Default geometry (see :data:`BASE_RADIUS` and friends):
   joint at ``90 + 120 k + 45 s`` degrees (the classic zig-zag layout);
 * home leg length 42.56 mm, leg length range [27.0 mm, 61.0 mm].
 
-Measured workspace with the default pivot (0, 0, 0.5 mm): over the Table I box the leg
-lengths span 27.61 mm to 62.30 mm; every pose with at most five axes at a travel limit is
-reachable, and 60 of the 64 box corners (93.75 %) are reachable.  The four unreachable
-corners all have z = +3 mm and rx = +10 deg (a leg exceeds l_max = 61 mm by up to
-1.3 mm); unreachable poses are confined to small regions around those corners (every
-coordinate beyond 65 % of its travel).  The lower leg limit is never active inside the box.
+A few corners of the Table I box (z = +3 mm with rx = +10 deg) need a leg longer than
+``LEG_MAX`` and are refused; the measured workspace is in docs/history/hardware-and-studies.md.
 """
 
 from __future__ import annotations
@@ -52,18 +49,19 @@ from core.geometry import (
 AXES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
 """Pose axis names, in pose-vector order."""
 
-# Table I of Cui et al. (ICRA 2015), SI units.
+# Travel range and closed-loop resolution: Table I of Cui et al. (ICRA 2015), SI units.
 TRAVEL_XY = 6e-3  # m, +-6 mm
 TRAVEL_Z = 3e-3  # m, +-3 mm
 TRAVEL_RXY = float(np.deg2rad(10.0))  # rad, +-10 deg
 TRAVEL_RZ = float(np.deg2rad(20.0))  # rad, +-20 deg
 RESOLUTION_TRANSLATION = 1e-9  # m, closed-loop resolution 1 nm
 RESOLUTION_ROTATION = 1e-6  # rad, closed-loop resolution 1 urad
-# SmarPod-like maximum speeds (SmarAct quotes a few mm/s for the SmarPod 70.42).
+# Maximum speeds: assumption, of the order SmarAct quotes for the SmarPod 70.42 (a few mm/s).
 MAX_SPEED_TRANSLATION = 5e-3  # m/s, 5 mm/s
 MAX_SPEED_ROTATION = float(np.deg2rad(10.0))  # rad/s, 10 deg/s
 
-# Default hexapod geometry, SI units (see the module docstring).
+# Default hexapod geometry and leg range, SI units (see the module docstring): assumption,
+# sized like a SmarPod 70.42.
 BASE_RADIUS = 45e-3  # m
 BASE_JOINT_Z = -40e-3  # m, in F
 BASE_HALF_ANGLE = float(np.deg2rad(15.0))  # rad, half spread of a base joint pair
@@ -72,7 +70,7 @@ PLATFORM_JOINT_Z = -5e-3  # m, in P
 PLATFORM_HALF_ANGLE = float(np.deg2rad(45.0))  # rad, offset of a platform joint from its base pair centre
 LEG_MIN = 27.0e-3  # m
 LEG_MAX = 61.0e-3  # m
-DEFAULT_PIVOT: tuple[float, float, float] = (0.0, 0.0, 0.5e-3)  # m, top of a 0.5 mm sample
+DEFAULT_PIVOT: tuple[float, float, float] = (0.0, 0.0, 0.5e-3)  # m, top of the paper's 0.5 mm die (Sec. IV-A)
 
 _FK_TOLERANCE = 1e-12  # m, leg-length residual for forward kinematics
 _FK_MAX_ITERATIONS = 50
@@ -123,7 +121,7 @@ def _readonly(a: ArrayLike, shape: tuple[int, ...], name: str) -> Array:
 
 @dataclass(frozen=True)
 class StageLimits:
-    """Per-axis travel limits, closed-loop resolution and maximum speed (Table I, SI units).
+    """Per-axis travel limits and closed-loop resolution (Table I) and maximum speed (assumption).
 
     All fields are 6-tuples in pose order (x, y, z, rx, ry, rz): ``lower``/``upper`` in
     m and rad, ``resolution`` in m and rad, ``max_speed`` in m/s and rad/s.

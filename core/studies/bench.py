@@ -11,10 +11,9 @@ from core.servo.loop import ServoRunner
 from core.studies.scenarios import scenario_config
 
 SIZES = ((659, 494), (320, 240))
-"""At 320 x 240 the view is 1.6 x 1.2 mm (same 5 µm object pixel): the paper-6dof start, 1.1 mm
-off-axis, is outside its basin and the trial stops unconverged (at 108 iterations, the
-intensity error grown above 3x its minimum), so that median covers the approach only
-(refine_total_ms is null)."""
+"""The paper's image size (Sec. IV-A) and a smaller one. At 320 x 240 the view is 1.6 x 1.2 mm
+(same 5 µm object pixel): the paper-6dof start, 1.1 mm off-axis, is outside its basin and the
+trial stops unconverged, so that median covers the approach only (refine_total_ms is null)."""
 
 
 def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,

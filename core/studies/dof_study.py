@@ -35,7 +35,7 @@ from core.studies.sweep import TrialSpec
 IVB_BOUNDS = {"err_x_um": 0.2, "err_y_um": 0.2, "err_z_um": 0.2, "err_rx_deg": PAPER_IVB_ERROR["rx_deg"],
               "err_ry_deg": PAPER_IVB_ERROR["ry_deg"], "err_rz_deg": PAPER_IVB_ERROR["rz_deg"]}
 """|final error| bounds of the IV-B verdict: the paper's z accuracy (0.17 µm, rounded up) on every
-translation and its rotations (0.027°, 0.036°, 0.003°)."""
+translation and its rotations (0.027°, 0.036°, 0.003°), all from Sec. IV-B."""
 
 CASES = ("6dof", "compare-hybrid", "compare-intensity", "far-hybrid", "far-intensity")
 DEFAULT_MICROSCOPES = ((40.0, 100.0), (20.0, 100.0), (17.5, 100.0), (10.0, 100.0), (40.0, 300.0), (10.0, 300.0),

@@ -61,11 +61,13 @@ TIMING_COLUMNS = ("elapsed_s", "cpu_s")
 """Wall-clock and CPU seconds of the trial on its worker: they differ between runs."""
 
 PAPER_BOX_UM_DEG = (500.0, 1000.0, 2000.0, 0.1, 0.1, 2.0)
-"""Half-widths of the paper's start box (Sec. IV-B/C), µm and degrees."""
+"""Half-widths of the paper's start box, µm and degrees: the Sec. IV-B start offsets (the paper
+gives no ry offset; ry takes rx's 0.1°, an assumption)."""
 METHODS = ("hybrid", "intensity")
 DEFAULT_MAX_ITERATIONS = 300
 SUCCESS_UM, SUCCESS_DEG = 5.0, 0.05
-"""A trial succeeds when it converged and its final true error is within these on every axis."""
+"""A trial succeeds when it converged and its final true error is within these on every axis
+(assumption: tolerances of this project, not the paper's)."""
 ENV_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                   "NUMEXPR_NUM_THREADS": "1"}
 
@@ -335,7 +337,7 @@ def local_cluster(workers: int) -> Iterator:
     from distributed import Client, LocalCluster
 
     # Dask's default MALLOC_TRIM_THRESHOLD_=65536 disables glibc's dynamic mmap threshold, so every
-    # image-sized temporary is mmapped and page-faulted anew: measured 2.3x slower trials. Unset it.
+    # image-sized temporary is mmapped and page-faulted anew, which slows trials. Unset it.
     env = {**ENV_ONE_THREAD, "MALLOC_TRIM_THRESHOLD_": None}
     with dask.config.set({"distributed.nanny.pre-spawn-environ": env}):
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
