@@ -119,6 +119,14 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("records", type=Path, help="a records CSV")
     pl.add_argument("--out", type=_plot_path, help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)")
 
+    c = sub.add_parser("calibrate", help="m of eq. 15 and the focus from a z-stack (a folder of images or a video)")
+    c.add_argument("--zstack", type=Path, required=True, metavar="DIR_OR_VIDEO",
+                   help="images named by z (e.g. z_-0.120mm.png) or listed in zstack.csv (file,z_um); "
+                        "a video with NAME.csv beside it (frame,z_um)")
+    c.add_argument("--plot", type=_plot_path, metavar="FILE", help="a Fig. 3-style figure of G against z")
+    c.add_argument("--json", action="store_true", help="print the result as JSON")
+    c.set_defaults(func=cmd_calibrate)
+
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
@@ -262,6 +270,31 @@ def cmd_bench(args) -> int:
                   f"whole step with the simulated stage {r['step_ms']:.2f} ms; "
                   f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
                   f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    """Fit eq. 15 to a z-stack with the servo's own G and defocus model; µm and px/mm at this edge."""
+    from core.studies.calibrate import calibrate_path, plot_calibration
+
+    r = calibrate_path(args.zstack)
+    if args.plot is not None:
+        try:
+            plot_calibration(r, args.plot)
+        except OSError as exc:
+            raise UsageError(f"--plot {args.plot}: cannot write it ({exc.strerror or exc})") from None
+    if args.json:
+        print(json.dumps({
+            "m_px_per_mm": r.m_px_per_mm, "focus_um": r.focus_z_m * 1e6, "peak_um": r.peak_z_m * 1e6,
+            "residual_px": r.residual_px, "frames": len(r.z_m), "frames_used": int(r.used.sum()),
+            "z_um": [round(z * 1e6, 3) for z in r.z_m], "G_per_pixel": r.G_per_pixel.tolist(),
+            "sigma_px": [s if np.isfinite(s) else None for s in r.sigma_px.tolist()], "used": r.used.tolist()}))
+    else:
+        print(f"m = {r.m_px_per_mm:.3f} px/mm (eq. 15), focus z = {r.focus_z_m * 1e6:.2f} µm "
+              f"(G peaks at {r.peak_z_m * 1e6:.2f} µm), residual {r.residual_px:.3f} px rms "
+              f"over {int(r.used.sum())} of {len(r.z_m)} frames")
+        if args.plot is not None:
+            print(f"wrote {args.plot}")
     return 0
 
 
