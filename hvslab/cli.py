@@ -285,12 +285,17 @@ def cmd_calibrate(args) -> int:
             raise UsageError(f"--plot {args.plot}: cannot write it ({exc.strerror or exc})") from None
     if args.json:
         print(json.dumps({
-            "m_px_per_mm": r.m_px_per_mm, "focus_um": r.focus_z_m * 1e6, "peak_um": r.peak_z_m * 1e6,
+            "m_px_per_mm": r.m_px_per_mm,
+            "model_m_px_per_mm": r.model_m_px_per_m * 1e-3 if np.isfinite(r.model_m_px_per_m) else None,
+            "focus_um": r.focus_z_m * 1e6, "peak_um": r.peak_z_m * 1e6,
             "residual_px": r.residual_px, "frames": len(r.z_m), "frames_used": int(r.used.sum()),
             "z_um": [round(z * 1e6, 3) for z in r.z_m], "G_per_pixel": r.G_per_pixel.tolist(),
-            "sigma_px": [s if np.isfinite(s) else None for s in r.sigma_px.tolist()], "used": r.used.tolist()}))
+            **{k: [s if np.isfinite(s) else None for s in v.tolist()]
+               for k, v in (("sigma_px", r.sigma_px), ("model_sigma_px", r.model_sigma_px))},
+            "used": r.used.tolist()}, allow_nan=False))
     else:
-        print(f"m = {r.m_px_per_mm:.3f} px/mm (eq. 15), focus z = {r.focus_z_m * 1e6:.2f} µm "
+        print(f"m = {r.m_px_per_mm:.3f} px/mm (eq. 15; {r.model_m_px_per_m * 1e-3:.3f} by the controller's "
+              f"defocus model), focus z = {r.focus_z_m * 1e6:.2f} µm "
               f"(G peaks at {r.peak_z_m * 1e6:.2f} µm), residual {r.residual_px:.3f} px rms "
               f"over {int(r.used.sum())} of {len(r.z_m)} frames")
         if args.plot is not None:

@@ -1,11 +1,19 @@
-"""Calibration from a z-stack: the blur slope m of eq. 15 and the focus, read as the servo reads them.
+"""Calibration from a z-stack: the blur slope m of eq. 15 and the focus, from the servo's own features.
 
 A z-stack is a folder of images or a video, one frame per stage z. Each frame's G per pixel
-(eqs. 16-17, :func:`core.servo.features.gradient_energy`) is turned into a blur sigma by the
-controller's own Gaussian defocus model (:class:`core.servo.features.DefocusModel`, eqs.
-13-14) built from the sharpest frame, and eq. 15, sigma = m |z - z_f|, is fitted to those
-sigmas by least squares. The sharpest frame and the lens carry some blur of their own, which
-adds in quadrature: sigma_i^2 = m^2 (z_i - z_f)^2 + q, q (px^2) fitted alongside.
+(eqs. 16-17, :func:`core.servo.features.gradient_energy`) is turned into a blur sigma, and
+eq. 15, sigma = m |z - z_f|, is fitted to those sigmas by least squares. The sharpest frame
+and the lens carry some blur of their own, which adds in quadrature: sigma_i^2 =
+m^2 (z_i - z_f)^2 + q, q (px^2) fitted alongside.
+
+sigma is read by eq. 13 itself: the sharpest frame blurred by sigma
+(:func:`core.blur.gaussian_blur`, as the servo blurs I*) must have the frame's G, both taken
+over the pixels at least 3 sigma_max in from the border, whose blur draws on no pixel
+outside the frame. The controller's Gaussian defocus model
+(:class:`core.servo.features.DefocusModel`) reads sigma too, and m is fitted to its reading
+on the same frames: it extends the sharpest frame by mirroring where a lens blurs in the
+scene beyond the view, so on a view with strong features by its edge it reads large blurs
+short (on the simulated die's 659 x 494 home view, 7 % at 12 px).
 
 Where each frame's z comes from (metres inside, any unit on disk):
 
@@ -24,8 +32,8 @@ Bad input raises a ValueError whose message is one readable line.
 The stack must show one peak of G: G above half its peak in one run of frames, and below it
 at both ends. m is fitted on the frames whose G has fallen under half the peak
 (:data:`MAX_RATIO`), whose scene G still exceeds the sensor noise's (:data:`MIN_SIGNAL_TO_FLOOR`)
-and whose blur stays under a sixteenth of the frame (:data:`MAX_SIGMA_FRACTION`), at least two
-on each side of the peak.
+and whose blur stays under a sixteenth of the frame's shorter side (:data:`MAX_SIGMA_FRACTION`),
+at least two on each side of the peak.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from core.blur import gaussian_blurs
 from core.servo.features import (
     DERIVATIVE_NOISE_GAIN,
     DefocusModel,
@@ -61,8 +70,11 @@ MIN_SIGNAL_TO_FLOOR = 1.0
 """Frames whose scene G is below this multiple of the sensor noise's G are left out: there an
 error in the noise floor moves the sigma read by more than eq. 15's slope."""
 MAX_SIGMA_FRACTION = 1.0 / 16.0
-"""Blurs beyond this share of the frame's shorter side are left out: the model extends the
-sharpest frame by mirroring, while a lens blurs in the scene beyond the view."""
+"""Blurs beyond this share of the frame's shorter side are left out: sigma is read over the
+pixels 3 sigma_max in from the border, which leaves 5/8 of each side."""
+BLUR_TABLE_SIZE = 96
+"""Blurs at which the sharpest frame is blurred to read sigma (log-spaced from 0.05 px)."""
+MIN_FRAME_PX = 64
 _UNITS_M = {"nm": 1e-9, "um": 1e-6, "µm": 1e-6, "μm": 1e-6, "mm": 1e-3, "m": 1.0}
 _Z_TOKEN = re.compile(
     r"(?<![a-z])z[=_:]?(?P<value>[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:e[+-]?\d+)?)(?P<unit>nm|um|µm|μm|mm|m)(?![a-z])",
@@ -90,10 +102,14 @@ class Calibration:
     G_per_pixel: NDArray[np.float64]
     """Raw G per pixel of each frame (eqs. 16-17), as Fig. 3 plots it."""
     sigma_px: NDArray[np.float64]
-    """Blur of each frame beyond the sharpest one's, read by the defocus model (NaN at the sharpest)."""
+    """Blur of each frame beyond the sharpest one's, read by eq. 13 (NaN at the sharpest)."""
+    model_sigma_px: NDArray[np.float64]
+    """The same read by the controller's :class:`core.servo.features.DefocusModel`."""
     used: NDArray[np.bool_]
     """The frames the m fit used."""
     m_px_per_m: float
+    model_m_px_per_m: float
+    """m fitted to ``model_sigma_px`` on the same frames: the slope the controller's model sees."""
     focus_z_m: float
     """z_f of the fit: where eq. 15's blur vanishes."""
     peak_z_m: float
@@ -108,7 +124,7 @@ class Calibration:
     reference_index: int
     curve_z_m: NDArray[np.float64] = field(repr=False)
     curve_G: NDArray[np.float64] = field(repr=False)
-    """The fitted model's raw G per pixel along ``curve_z_m``, for the plot."""
+    """Raw G per pixel of the sharpest frame blurred to the fit's sigma along ``curve_z_m``."""
 
     @property
     def m_px_per_mm(self) -> float:
@@ -268,8 +284,9 @@ def read_zstack(path: str | Path, border: int = 10) -> ZStack:
         if frame.shape != shape:
             raise ValueError(f"{name} is {frame.shape[1]}x{frame.shape[0]} px, {names[0]} "
                              f"{shape[1]}x{shape[0]}: all frames must have one size")
-    if min(shape) < 2 * border + 16:
-        raise ValueError(f"frames of {shape[1]}x{shape[0]} px are too small (at least {2 * border + 16} px a side)")
+    if min(shape) < max(MIN_FRAME_PX, 4 * border):
+        raise ValueError(f"frames of {shape[1]}x{shape[0]} px are too small "
+                         f"(at least {max(MIN_FRAME_PX, 4 * border)} px a side)")
     if len(frames) < MIN_FRAMES:
         raise ValueError(f"{len(frames)} frames: a z-stack needs at least {MIN_FRAMES}")
     z_m = np.asarray(z, float)
@@ -335,6 +352,33 @@ def _fit_slope(z: NDArray, sigma: NDArray) -> tuple[float, float, float, float]:
     return abs(m_mm) * 1e3, zf_mm * 1e-3, float(q), float(np.sqrt(np.mean(fit.fun**2)))
 
 
+def _blur_table(reference: NDArray, sigma_max: float, floor: float,
+                borders: tuple[int, ...]) -> tuple[NDArray, NDArray]:
+    """(sigmas, the scene's G of ``reference`` blurred by each, one row per border): eq. 13 by
+    :func:`core.blur.gaussian_blurs`. Unblurred, the noise's G ``floor`` is taken off; blurred,
+    the reference's noise adds under a tenth of it from 1 px on and is left in."""
+    sigmas = np.concatenate([[0.0], np.geomspace(0.05, 1.25 * sigma_max, BLUR_TABLE_SIZE - 1)])
+    frame = np.asarray(reference, np.float32)
+    blurred = gaussian_blurs(frame, list(sigmas[1:]))
+    return sigmas, np.array([[gradient_energy(frame, border) - floor, *(gradient_energy(b, border) for b in blurred)]
+                             for border in borders])
+
+
+def _read_sigma(ratio: NDArray, sigmas: NDArray, table_ratio: NDArray) -> NDArray:
+    """sigma where the table's G ratio (made non-increasing) equals ``ratio``; inf below its end."""
+    table = np.minimum.accumulate(table_ratio)
+    sigma = np.interp(-ratio, -table, sigmas)
+    return np.where(ratio < table[-1], np.inf, sigma)
+
+
+def _model_slope(z: NDArray, sigma: NDArray) -> float:
+    """m fitted to the controller model's sigmas, NaN where they give none."""
+    try:
+        return _fit_slope(z, sigma)[0] if np.all(np.isfinite(sigma)) else math.nan
+    except ValueError:
+        return math.nan
+
+
 def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     """m of eq. 15 (px per m), the focus and the G-vs-z curve of a z-stack."""
     if len(stack.z_m) < MIN_FRAMES:
@@ -345,11 +389,15 @@ def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     floor = DERIVATIVE_NOISE_GAIN * noise_var
     scene = G - floor
     top = _single_peak(scene, floor, stack.names)
+    sigma_max = MAX_SIGMA_FRACTION * min(stack.frames.shape[1:])
+    inner = border + math.ceil(3.0 * sigma_max)
+    inner_scene = np.array([gradient_energy(frame, inner) for frame in stack.frames]) - floor
+    sigmas, (table_G, table_inner) = _blur_table(stack.frames[top], sigma_max, floor, (border, inner))
+    sigma = _read_sigma(inner_scene / inner_scene[top], sigmas, table_inner / inner_scene[top])
     model = DefocusModel(stack.frames[top], border, noise_var)
     ratio = scene / scene[top]
-    sigma = np.array([model.sigma_from_ratio(r) if r > 0 else np.inf for r in ratio])
-    sigma[top] = np.nan
-    sigma_max = MAX_SIGMA_FRACTION * min(stack.frames.shape[1:])
+    model_sigma = np.array([model.sigma_from_ratio(r) if r > 0 else np.inf for r in ratio])
+    sigma[top] = model_sigma[top] = np.nan
     used = (ratio <= MAX_RATIO) & (scene >= MIN_SIGNAL_TO_FLOOR * floor) & (sigma <= sigma_max)
     below, above = int(np.sum(used[:top])), int(np.sum(used[top + 1 :]))
     if min(below, above) < MIN_FIT_FRAMES_PER_SIDE:
@@ -360,8 +408,9 @@ def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     curve_z = np.union1d(np.linspace(z[0], z[-1], 400), z_f + np.linspace(-3.0, 3.0, 121) / m)
     curve_z = curve_z[(curve_z >= z[0]) & (curve_z <= z[-1])]
     curve_sigma = np.sqrt(np.maximum(m**2 * (curve_z - z_f) ** 2 + q, 0.0))
-    curve_G = floor + scene[top] * np.array([model.G(s) for s in curve_sigma]) / model.G0
-    return Calibration(stack.source, stack.names, z, G, sigma, used, m, z_f, _peak_vertex(z, scene, top), q, rms,
+    curve_G = floor + np.interp(curve_sigma, sigmas, table_G)
+    return Calibration(stack.source, stack.names, z, G, sigma, model_sigma, used, m,
+                       _model_slope(z[used], model_sigma[used]), z_f, _peak_vertex(z, scene, top), q, rms,
                        floor, top, curve_z, curve_G)
 
 
@@ -410,12 +459,12 @@ def plot_calibration(result: Calibration, path: str | Path, title: str | None = 
     z_mm = result.z_m * 1e3
     fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
     ax.plot(result.curve_z_m * 1e3, result.curve_G, "-", color="C0",
-            label=f"defocus model, m = {result.m_px_per_mm:.2f} px/mm (rms {result.residual_px:.2f} px)")
+            label=f"sharpest frame blurred by eq. 15, m = {result.m_px_per_mm:.2f} px/mm (rms {result.residual_px:.2f} px)")
     ax.plot(z_mm[result.used], result.G_per_pixel[result.used], "o", ms=4, color="C1", label="frames fitted")
     ax.plot(z_mm[~result.used], result.G_per_pixel[~result.used], "o", ms=4, mfc="none", color="C1",
             label="other frames")
     ax.axvline(result.focus_z_m * 1e3, color="C2", ls="--", lw=1,
-               label=f"focus z = {result.focus_z_m * 1e6:.1f} µm")
+               label=f"focus z = {result.focus_z_m * 1e6:.2f} µm")
     ax.axhline(result.noise_floor, color="0.6", ls=":", lw=1, label="sensor noise floor")
     ax.set_xlabel("z (mm)")
     ax.set_ylabel("image gradient G per pixel (grey²/px²)")

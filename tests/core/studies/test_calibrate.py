@@ -1,9 +1,10 @@
 """Tests for core.studies.calibrate: m of eq. 15 and the focus recovered from simulated z-stacks
-written to disk (320x240 frames, 61 a stack, data-sheet sensor noise), the CSV and video
-paths, and the refusals of bad stacks.
+written to disk (320x240 frames, 61 a stack, data-sheet sensor noise, and one at the default
+659x494), the CSV and video paths, and the refusals of bad stacks.
 
 Tolerances: m within 5 % of the simulator's ``Optics.defocus_px_per_m``, focus within one z
-step of the simulator's z = 0 (measured: m 0.5-0.6 % high, focus within 0.3 µm).
+step of the simulator's z = 0 (measured: m 0.7-1.6 % high at 320x240, within 0.4 % at
+659x494; focus within 0.5 µm).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ SETTINGS = settings(derandomize=True, deadline=None, max_examples=60)
 
 # (m in px/mm, z step in µm, half range in mm, grid offset in µm so no frame sits at focus, seed,
 # sensor noise scale): 0.4 px of blur a step, out to 12 px. At 3x the data sheet's noise the
-# noise floor leaves ~18 frames to the fit (measured: m 2.2 % low).
+# noise floor leaves ~18 frames to the fit (measured: m 1.6 % high).
 STACKS = {"m40": (40.0, 10.0, 0.3, 3.0, 0, 1.0), "m20": (20.0, 20.0, 0.6, -7.0, 1, 1.0),
           "m40-noisy": (40.0, 10.0, 0.3, -4.0, 2, 3.0)}
 
@@ -80,6 +81,18 @@ def test_the_simulators_m_and_focus_are_recovered(results, name):
     assert r.used[:top].sum() >= 5 and r.used[top + 1 :].sum() >= 5 and not r.used[top]
     expected = m * 1e3 * np.abs(r.z_m[r.used])
     assert np.allclose(r.sigma_px[r.used], expected, rtol=0.05, atol=0.3)
+    assert np.isfinite(r.model_m_px_per_m) and np.all(np.isfinite(r.model_sigma_px[r.used]))
+
+
+def test_the_default_view_is_calibrated(tmp_path):
+    """659x494, the paper's 40 µm grid (focus half-way between two frames) over +-1.2 mm: 1.6 px
+    of blur a step, 24 frames fitted. Measured: m 0.2 % high, focus 0.05 µm (the controller's
+    DefocusModel reads m 8.6 % low there: its mirror extension misses the strong features by
+    the view's edge)."""
+    C.write_simulated_zstack(tmp_path, -1.22e-3, 1.18e-3, 40e-6, 40e3, noise=1.0, seed=0, width_px=659, height_px=494)
+    r = C.calibrate_path(tmp_path)
+    assert m_matches(r, 40.0), r.m_px_per_mm
+    assert abs(r.focus_z_m) <= 40e-6, r.focus_z_m
 
 
 def test_a_wrong_m_is_told_apart(results):
