@@ -27,7 +27,9 @@ Where each frame's z comes from (metres inside, any unit on disk):
   the sign, never a separator.
 
 Images (PNG, PGM, TIFF, JPEG) and video frames are read as 8-bit grey, colour converted.
-Bad input raises a ValueError whose message is one readable line.
+Lossy compression adds block edges that G reads as detail: on a simulated stack JPEG at
+quality 95 gave m 15 % low and an MJPG video 6 % low; PNG, TIFF or a lossless video (FFV1)
+keep the frames as taken. Bad input raises a ValueError whose message is one readable line.
 
 The stack must show one peak of G: G above half its peak in one run of frames, and below it
 at both ends. m is fitted on the frames whose G has fallen under half the peak
@@ -67,8 +69,8 @@ MAX_RATIO = 0.5
 """Frames whose G is more than this share of the peak's are left out of the m fit: near focus
 the sharpest frame's and the lens's own blur dominate and G barely reads sigma."""
 MIN_SIGNAL_TO_FLOOR = 1.0
-"""Frames whose scene G is below this multiple of the sensor noise's G are left out: there an
-error in the noise floor moves the sigma read by more than eq. 15's slope."""
+"""Frames whose scene G is below this multiple of the sensor noise's G are left out: there a
+small error in the estimated noise floor is a large one in the sigma read."""
 MAX_SIGMA_FRACTION = 1.0 / 16.0
 """Blurs beyond this share of the frame's shorter side are left out: sigma is read over the
 pixels 3 sigma_max in from the border, which leaves 5/8 of each side."""
@@ -356,7 +358,7 @@ def _blur_table(reference: NDArray, sigma_max: float, floor: float,
                 borders: tuple[int, ...]) -> tuple[NDArray, NDArray]:
     """(sigmas, the scene's G of ``reference`` blurred by each, one row per border): eq. 13 by
     :func:`core.blur.gaussian_blurs`. Unblurred, the noise's G ``floor`` is taken off; blurred,
-    the reference's noise adds under a tenth of it from 1 px on and is left in."""
+    the reference's noise adds a tenth of it at 1 px and an eightieth at 2 px, and is left in."""
     sigmas = np.concatenate([[0.0], np.geomspace(0.05, 1.25 * sigma_max, BLUR_TABLE_SIZE - 1)])
     frame = np.asarray(reference, np.float32)
     blurred = gaussian_blurs(frame, list(sigmas[1:]))
@@ -392,6 +394,9 @@ def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     sigma_max = MAX_SIGMA_FRACTION * min(stack.frames.shape[1:])
     inner = border + math.ceil(3.0 * sigma_max)
     inner_scene = np.array([gradient_energy(frame, inner) for frame in stack.frames]) - floor
+    if not inner_scene[top] > max(MIN_SIGNAL_TO_FLOOR * floor, 1e-6):
+        raise ValueError(f"the sharpest frame ({stack.names[top]}) shows no detail above the sensor noise "
+                         f"more than {inner} px in from its border, where the blur is read")
     sigmas, (table_G, table_inner) = _blur_table(stack.frames[top], sigma_max, floor, (border, inner))
     sigma = _read_sigma(inner_scene / inner_scene[top], sigmas, table_inner / inner_scene[top])
     model = DefocusModel(stack.frames[top], border, noise_var)

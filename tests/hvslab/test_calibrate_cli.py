@@ -28,6 +28,7 @@ def test_calibrate_json_and_plot(stack, tmp_path):
     r = json.loads(out.splitlines()[-1])
     assert abs(r["m_px_per_mm"] / 30.0 - 1.0) <= 0.05, r["m_px_per_mm"]
     assert abs(r["focus_um"]) <= STEP_M * 1e6, r["focus_um"]
+    assert r["model_m_px_per_mm"] > 0 and r["residual_px"] < 0.1
     assert r["frames"] == 32 and 10 <= r["frames_used"] <= r["frames"]
     assert len(r["z_um"]) == len(r["G_per_pixel"]) == len(r["sigma_px"]) == len(r["used"]) == 32
     assert plot.read_bytes()[:4] == b"\x89PNG"
