@@ -26,7 +26,10 @@ from core.studies.reproduce import (
     FIGURES,
     FULL_MAX_ITERATIONS,
     QUICK_MAX_ITERATIONS,
+    command_line,
     reproduce,
+    results_page,
+    results_table,
 )
 from core.studies.sweep import (
     DEFAULT_MAX_ITERATIONS,
@@ -47,13 +50,58 @@ from core.studies.sweep import (
 from hvslab.arguments import finite_number, whole_number
 
 
+RESULTS_BEGIN, RESULTS_END = "<!-- results:begin -->", "<!-- results:end -->"
+"""The README's generated results block lies between these two lines."""
+
+
+def results_block(readme: str) -> str:
+    """The text between the README's results markers, stripped."""
+    begin, end = readme.find(RESULTS_BEGIN), readme.find(RESULTS_END)
+    if begin < 0 or end < begin:
+        raise ValueError(f"the README has no {RESULTS_BEGIN} ... {RESULTS_END} block")
+    return readme[begin + len(RESULTS_BEGIN):end].strip()
+
+
+def with_results_block(readme: str, table: str) -> str:
+    """``readme`` with its results block replaced by ``table``; the rest unchanged."""
+    results_block(readme)  # the markers are there
+    begin, end = readme.index(RESULTS_BEGIN) + len(RESULTS_BEGIN), readme.index(RESULTS_END)
+    return f"{readme[:begin]}\n{table.strip()}\n{readme[end:]}"
+
+
+def docs_paths(root: Path) -> tuple[Path, Path, Path]:
+    """README.md, docs/results.md and docs/results.json under ``root``, checked before any trial runs."""
+    readme, docs = root / "README.md", root / "docs"
+    if not readme.is_file() or not docs.is_dir():
+        raise ValueError(f"--update-docs {root}: needs README.md and docs/ there (the project's root)")
+    results_block(readme.read_text(encoding="utf-8"))
+    return readme, docs / "results.md", docs / "results.json"
+
+
+def update_docs(root: Path, results: dict) -> tuple[Path, Path, Path]:
+    """Write the results table into the README's block and docs/results.md, the numbers into docs/results.json."""
+    readme, page, numbers = docs_paths(root)
+    text = with_results_block(readme.read_text(encoding="utf-8"), results_table(results))
+    atomic_write_bytes(readme, text.encode())
+    atomic_write_bytes(page, results_page(results).encode())
+    atomic_write_bytes(numbers, (json.dumps(results, indent=1) + "\n").encode())
+    return readme, page, numbers
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress)
+    command = None
+    if args.update_docs is not None:
+        docs_paths(args.update_docs)
+        command = command_line(args.out, args.seed, args.quick) + " --update-docs"
+    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress,
+                        command=command)
     for c in results["claims"]:
         print(f"[{'ok' if c['holds'] else 'FAIL'}] {c['where']}: {c['claim']} -- {c['evidence']}")
     print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} "
           f"in {time.perf_counter() - t0:.0f} s")
+    if args.update_docs is not None:
+        print("updated " + ", ".join(str(p) for p in update_docs(args.update_docs, results)))
     return 0
 
 
@@ -66,12 +114,12 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
     p.add_argument("--quick", action="store_true",
                    help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
+    p.add_argument("--update-docs", type=Path, nargs="?", const=Path("."), default=None, metavar="ROOT",
+                   help="also write the results table into README.md (between its results markers), "
+                        "docs/results.md and docs/results.json under ROOT (default: the current directory)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reproduce)
     return p
-
-
-
 
 
 def _methods(text: str) -> tuple[str, ...]:

@@ -15,3 +15,4 @@ def test_readme_python_example_runs(capsys):
         exec(compile(code, str(README), "exec"), {"__name__": "readme_example"})
     out = capsys.readouterr().out
     assert "'stop_reason'" in out and "'final_error'" in out
+    assert "'converged': True" in out, f"the README's example does not converge: {out[-400:]}"

@@ -456,13 +456,8 @@ def write_report(path: Path, results: dict) -> None:
         unit, digits = ("µm", 3) if k.endswith("um") else ("°", 4)
         L.append(f"| Fig. 8 (IV-D) | final error {name} ({unit}), with / without the light step | "
                  f"unaffected | {_fmt(abs(lt['final_error'][k]), digits)} / {_fmt(abs(ch['final_error'][k]), digits)} |")
-    L += ["", "## The paper's claims, checked on this run", "", "| Where | Claim | Holds | Evidence |", "|---|---|---|---|"]
-    for c in results["claims"]:
-        L.append(f"| {c['where']} | {c['claim']} | {'yes' if c['holds'] else '**no**'} | {_cell(c['evidence'])} |")
-    L += ["", "## Trials", "", "| Trial | Reproduces | Start offset (µm, µm, µm, °, °, °) | Stop |", "|---|---|---|---|"]
-    for key, t in tr.items():
-        L.append(f"| {key} | {t['what']} | {', '.join(f'{v:g}' for v in t['start_offset_um_deg'])} | "
-                 f"{_cell(t['stop_reason'])} ({t['iterations']} iterations) |")
+    L += ["", "## The paper's claims, checked on this run", "", *_claims_table(results),
+          "", "## Trials", "", *_trials_table(results)]
     p = results["parameters"]
     L += ["", "## Parameters", "",
           f"- seed {results['seed']}, quick mode: {'yes' if results['quick'] else 'no'}, "
@@ -477,6 +472,94 @@ def write_report(path: Path, results: dict) -> None:
           f"- light test: {', '.join(f'level {lv} at iteration {it}' for it, lv in tr['light-hybrid']['light_steps'])}",
           "- per-trial configurations are in `results.json` under `configs`.", ""]
     path.write_text("\n".join(L), encoding="utf-8")
+
+
+def _claims_table(results: dict) -> list[str]:
+    """The paper's claims with this run's verdict and evidence, as markdown table lines."""
+    L = ["| Where | Claim | Holds | Evidence |", "|---|---|---|---|"]
+    for c in results["claims"]:
+        L.append(f"| {c['where']} | {c['claim']} | {'yes' if c['holds'] else '**no**'} | {_cell(c['evidence'])} |")
+    return L
+
+
+def _trials_table(results: dict) -> list[str]:
+    """Every trial's start and full stop reason, as markdown table lines."""
+    L = ["| Trial | Reproduces | Start offset (µm, µm, µm, °, °, °) | Stop |", "|---|---|---|---|"]
+    for key, t in results["trials"].items():
+        L.append(f"| {key} | {t['what']} | {', '.join(f'{v:g}' for v in t['start_offset_um_deg'])} | "
+                 f"{_cell(t['stop_reason'])} ({t['iterations']} iterations) |")
+    return L
+
+
+def _short_reason(reason: str) -> str:
+    """The head of a stop reason for a table cell: its first clause, or two when the first is one word
+    ("diverged: the die is drifting out of focus"); the full reason is in the trials table."""
+    parts = reason.split(": ")
+    head = ": ".join(parts[:2]) if len(parts) > 1 and " " not in parts[0] else parts[0]
+    return _cell(head)
+
+
+def _outcome(t: dict) -> str:
+    if t["converged"]:
+        return f"converged in {t['iterations']} it."
+    return f"**not converged**: {_short_reason(t['stop_reason'])}, after {t['iterations']} it."
+
+
+def _pose_text(values: dict, exact: bool = False) -> str:
+    """|x|, |y|, |z| µm; |rx|, |ry|, |rz| ° of an error dict keyed like ERROR_KEYS (``exact``: as given)."""
+    show = (lambda v, d: f"{v:g}") if exact else _fmt  # noqa: E731
+    t = ", ".join(show(abs(values[k]), 3) for k in ERROR_KEYS[:3])
+    r = ", ".join(f"{show(abs(values[k]), 4)}°" for k in ERROR_KEYS[3:])
+    return f"{t} µm; {r}"
+
+
+def _light_text(t: dict) -> str:
+    return ", ".join(f"light {lv:g} at iteration {it}" for it, lv in t["light_steps"]) or "no light step"
+
+
+def results_table(results: dict) -> str:
+    """The paper's Section IV next to this run, as one markdown table and a line on the claims.
+
+    ``results`` is what :func:`reproduce` returns (or its results.json). The README's results
+    block and docs/results.md are this text, written by ``hvslab reproduce --update-docs``.
+    """
+    tr, g = results["trials"], results["fig3"]
+    b, ch, ci = tr["paper-6dof"], tr["compare-hybrid"], tr["compare-intensity"]
+    hh, hi, lt = tr["heavy-blur-hybrid"], tr["heavy-blur-intensity"], tr["light-hybrid"]
+    z = lambda t: f"z {_fmt(abs(t['final_error']['z_um']), 3)} µm"  # noqa: E731
+    rows = [
+        ("B: paper-6dof, hybrid", _pose_text(PAPER_IVB_ERROR, exact=True), f"{_outcome(b)}: {_pose_text(b['final_error'])}"),
+        ("C: paper-compare, hybrid", f"z {PAPER_IVC_Z_UM['hybrid']:g} µm", f"{_outcome(ch)}: {z(ch)}"),
+        ("C: paper-compare, intensity-only", f"z {PAPER_IVC_Z_UM['intensity']:g} µm, in more iterations",
+         f"{_outcome(ci)}: {z(ci)}"),
+        ("C (end): 2.8 mm off focus, hybrid", "converges", f"{_outcome(hh)}: {z(hh)}"),
+        ("C (end): 2.8 mm off focus, intensity-only", "does not converge", f"{_outcome(hi)}"),
+        (f"D: paper-light, {_light_text(lt)}", "convergence and accuracy unaffected",
+         f"{_outcome(lt)}: {_pose_text(lt['final_error'])}"),
+        ("Fig. 3: G per pixel against z", "one peak, at focus",
+         f"{g['peaks']} peak(s), the maximum at z = {g['max_z_um']:.0f} µm "
+         f"(grid step {Z_SWEEP_MM[2] * 1e3:.0f} µm)"),
+    ]
+    L = ["| paper, Sec. IV | paper's result | this run |", "| --- | --- | --- |"]
+    L += [f"| {a} | {p} | {o} |" for a, p, o in rows]
+    claims = results["claims"]
+    failing = [f"{c['where']}, {c['claim']}" for c in claims if not c["holds"]]
+    L += ["", f"{sum(c['holds'] for c in claims)} of {len(claims)} of the paper's claims hold on this run"
+          + (f"; not: {'; '.join(failing)}" if failing else "") + ". "
+          f"Seed {results['seed']}{', quick mode' if results['quick'] else ''}, iteration cap "
+          f"{results['parameters']['max_iterations']}; final errors are the simulator's true pose errors. "
+          f"Generated by `{results['command']}`."]
+    return "\n".join(L)
+
+
+def results_page(results: dict) -> str:
+    """docs/results.md: the results table, the claims with their evidence, and every trial's stop."""
+    return "\n".join(["# Results", "",
+                      "Generated by `hvslab reproduce --update-docs` (the README's results block is the same "
+                      "table); do not edit by hand. What each trial reproduces is in "
+                      "[method.md](method.md); the figures are written by `hvslab reproduce --out DIR`.", "",
+                      results_table(results), "", "## The paper's claims, checked on this run", "",
+                      *_claims_table(results), "", "## Trials", "", *_trials_table(results), ""])
 
 
 def _write_records_csv(path: Path, t: TrialResult) -> None:

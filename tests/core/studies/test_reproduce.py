@@ -202,3 +202,37 @@ def test_bad_input_is_a_value_error(tmp_path):
         R.reproduce(tmp_path / "file", quick=True, progress=False)
     with pytest.raises(ValueError, match="seed"):
         R.reproduce(tmp_path / "out", seed=-1, quick=True, progress=False)
+
+
+# -- the results table (README and docs/results.md) -----------------------------------------
+
+
+def test_results_table_puts_each_trial_next_to_the_paper(fake_reproduce_results):
+    table = R.results_table(fake_reproduce_results)
+    lines = table.splitlines()
+    rows = [ln for ln in lines if ln.startswith("| ") and not ln.startswith(("| paper", "| ---"))]
+    assert len(rows) == 7 and all(ln.count(" | ") == 2 for ln in rows), "one 3-column row per result"
+    assert "converged in 66 it.: 0.001, 0.002, 0.013 µm; 0.0009°, 0.0022°, 0.0000°" in table
+    assert "| 0.65, 0.47, 0.17 µm; 0.027°, 0.036°, 0.003° |" in table, "the paper's numbers come from the module's constants"
+    assert "**not converged**: diverged: the die is drifting out of focus, after 325 it." in table
+    assert "**not converged**: stage refused the move, after 64 it." in table
+    assert "light 1.5 at iteration 8" in table and "1 peak(s), the maximum at z = -20 µm" in table
+    holds = sum(c["holds"] for c in fake_reproduce_results["claims"])
+    assert f"{holds} of 6 of the paper's claims hold" in lines[-1]
+    assert "not: Sec. IV-C, both laws converge" in lines[-1]
+    assert fake_reproduce_results["command"] in lines[-1]
+
+
+def test_results_table_follows_the_numbers(fake_reproduce_results):
+    before = R.results_table(fake_reproduce_results)
+    fake_reproduce_results["trials"]["compare-hybrid"]["final_error"]["z_um"] = -0.5
+    after = R.results_table(fake_reproduce_results)
+    assert "z 0.020 µm" in before and "z 0.500 µm" in after and "z 0.500 µm" not in before
+
+
+def test_results_page_holds_the_table_the_claims_and_every_stop(fake_reproduce_results):
+    page = R.results_page(fake_reproduce_results)
+    assert page.startswith("# Results\n") and R.results_table(fake_reproduce_results) in page
+    for c in fake_reproduce_results["claims"]:
+        assert f"| {c['claim']} |" in page
+    assert "upper limit \\| 3000 µm" in page, "a '|' in a stop reason is escaped in its cell"
