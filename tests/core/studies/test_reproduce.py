@@ -214,8 +214,8 @@ def test_results_table_puts_each_trial_next_to_the_paper(fake_reproduce_results)
     assert len(rows) == 7 and all(ln.count(" | ") == 2 for ln in rows), "one 3-column row per result"
     assert "converged in 66 it.: 0.001, 0.002, 0.013 µm; 0.0009°, 0.0022°, 0.0000°" in table
     assert "| 0.65, 0.47, 0.17 µm; 0.027°, 0.036°, 0.003° |" in table, "the paper's numbers come from the module's constants"
-    assert "**not converged**: diverged: the die is drifting out of focus, after 325 it." in table
-    assert "**not converged**: stage refused the move, after 64 it." in table
+    assert "**not converged** after 325 it. (diverged: the die is drifting out of focus): z 2460.000 µm" in table
+    assert "| **not converged** after 64 it. (stage refused the move) |" in table
     assert "light 1.5 at iteration 8" in table and "1 peak(s), the maximum at z = -20 µm" in table
     holds = sum(c["holds"] for c in fake_reproduce_results["claims"])
     assert f"{holds} of 6 of the paper's claims hold" in lines[-1]
