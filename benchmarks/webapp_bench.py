@@ -66,7 +66,8 @@ def run(seconds: float, presses: int) -> dict:
 
     from core.servo.loop import StopRule
     from webapp.app import AppSettings, build_app
-    from webapp.lab import LabSettings, SetLight, SetSpeed
+    from webapp.lab.commands import SetLight, SetSpeed
+    from webapp.lab.settings import LabSettings
 
     never = StopRule(min_iterations=10**9, divergence_window=10**9)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

@@ -19,8 +19,13 @@ import numpy as np
 import viser
 from threadpoolctl import threadpool_limits
 
-from webapp.lab import LabSettings, LabSnapshot, LabState, SetDesiredPose
-from webapp.panels import LabPanels, PanelLayout, notify
+from webapp.lab.commands import SetDesiredPose
+from webapp.lab.settings import LabSettings
+from webapp.lab.snapshot import LabSnapshot
+from webapp.lab.state import LabState
+from webapp.panels import notifications
+from webapp.panels.layout import PanelLayout
+from webapp.panels.window import LabPanels
 from webapp.scene import LabScene, SceneStyle
 
 _ALL_INTERFACES = ("0.0.0.0", "::", "")
@@ -159,7 +164,7 @@ def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) 
             lab.post(SetDesiredPose(tuple(float(v) for v in scene.target_pose()), origin="gizmo"))
         except Exception as exc:
             traceback.print_exc(file=sys.stderr)
-            notify(server, event.client, "Target not applied", f"{type(exc).__name__}: {exc}", "error")
+            notifications.notify(server, event.client, "Target not applied", f"{type(exc).__name__}: {exc}", "error")
 
     scene.gizmo.on_update(gizmo_moved)
     presenter = Presenter(lab, scene, panels, settings.frame_hz, settings.scene_hz)

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from core.geometry import pose_from_platform_transform
 from core.hardware.sample import die_mesh
-from webapp.lab import LabStatics
+from webapp.lab.snapshot import LabStatics
 
 Array = NDArray[np.float64]
 RGB = tuple[int, int, int]

@@ -5,7 +5,9 @@ import viser
 
 from tests.webapp.gui_driver import GuiDriver
 from webapp.app import AppSettings, build_app
-from webapp.lab import LabSettings
+from webapp.lab.commands import ClearLightSteps, SetDesiredPose
+from webapp.lab.settings import LabSettings
+from webapp.panels.window import LabPanels
 
 
 def start_app(**lab_settings) -> tuple[viser.ViserServer, object]:
@@ -34,14 +36,34 @@ def gui(app) -> GuiDriver:
 @pytest.fixture
 def notes(monkeypatch):
     """Every notification the GUI sends: (title, body, level)."""
-    import webapp.panels
+    import webapp.panels.notifications
 
     sent: list[tuple[str, str, str]] = []
-    real = webapp.panels.notify
+    real = webapp.panels.notifications.notify
 
     def record(server, client, title, body, level="info"):
         sent.append((title, body, level))
         real(server, client, title, body, level)
 
-    monkeypatch.setattr(webapp.panels, "notify", record)
+    monkeypatch.setattr(webapp.panels.notifications, "notify", record)
     return sent
+
+
+@pytest.fixture
+def panels(app, gui) -> LabPanels:
+    """Paused at iteration 0 of paper-compare with the default widget values."""
+    p = app.panels
+    gui.click(p.pause_button)
+    gui.set(p.preset, "paper-light")
+    gui.set(p.preset, "paper-compare")
+    gui.set(p.method, "hybrid")
+    for h, v in ((p.lam, 20.0), (p.lam_z, 20.0), (p.mu, 0.01), (p.light, 1.0), (p.noise, 1.0)):
+        gui.set(h, v)
+    gui.set(p.as_fast, True)
+    gui.set(p.compensation, True)
+    app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
+    app.lab.post(ClearLightSteps())
+    gui.click(p.reset_button)
+    s = gui.settle()
+    assert s.iteration == 0 and not s.running and s.desired_pose == (0.0,) * 6
+    return p

@@ -16,7 +16,7 @@ import viser
 from viser._scene_handles import TransformControlsEvent
 
 from webapp.app import App
-from webapp.lab import LabSnapshot
+from webapp.lab.snapshot import LabSnapshot
 from webapp.scene import die_transform, wxyz_from_matrix
 
 

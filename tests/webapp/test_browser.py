@@ -19,7 +19,7 @@ import pytest
 
 from core.servo.loop import POSE_UNITS
 from tests.webapp.conftest import start_app
-from webapp.lab import Pause, SetDesiredPose
+from webapp.lab.commands import Pause, SetDesiredPose
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -1,0 +1,153 @@
+"""What the GUI may ask of the lab: one frozen dataclass per command, and the values it accepts.
+
+Commands carry SI values (m, rad) like the core. The servo thread checks them when it applies
+them (:mod:`webapp.lab.handlers`): a bad value becomes a "Refused" notice, never a crash.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Union
+
+Method = Literal["hybrid", "intensity"]
+METHODS: tuple[str, ...] = ("hybrid", "intensity")
+LIGHT_RANGE = (0.2, 2.0)
+"""Light levels the lab accepts (the issue's slider range)."""
+NOISE_RANGE = (0.0, 3.0)
+SPEED_RANGE = (1.0, 200.0)
+"""Iterations per second of the speed cap (None = as fast as possible)."""
+
+
+@dataclass(frozen=True)
+class Start:
+    """Run the trial (a stopped trial is reset first)."""
+
+
+@dataclass(frozen=True)
+class Pause:
+    pass
+
+
+@dataclass(frozen=True)
+class StepOnce:
+    """Pause, then run exactly one iteration."""
+
+
+@dataclass(frozen=True)
+class Reset:
+    """New trial from the configured start; paused at iteration 0."""
+
+
+@dataclass(frozen=True)
+class SetMethod:
+    method: str
+
+
+@dataclass(frozen=True)
+class SetGains:
+    """Change some gains live; None keeps a gain."""
+
+    lam: float | None = None
+    lam_z: float | None = None
+    mu: float | None = None
+
+
+@dataclass(frozen=True)
+class SetDesiredAxis:
+    """One axis of the desired stage pose (m or rad)."""
+
+    axis: int
+    value: float
+
+
+@dataclass(frozen=True)
+class SetDesiredPose:
+    """The whole desired stage pose (m, rad), e.g. from the gizmo."""
+
+    pose: tuple[float, ...]
+    origin: str = "gizmo"
+
+
+@dataclass(frozen=True)
+class ChoosePreset:
+    name: str
+
+
+@dataclass(frozen=True)
+class RandomStart:
+    pass
+
+
+@dataclass(frozen=True)
+class SetLight:
+    level: float
+
+
+@dataclass(frozen=True)
+class LightStepNow:
+    level: float
+
+
+@dataclass(frozen=True)
+class ScheduleLightStep:
+    iteration: int
+    level: float
+
+
+@dataclass(frozen=True)
+class ClearLightSteps:
+    pass
+
+
+@dataclass(frozen=True)
+class SetLightCompensation:
+    """Light compensation on (beyond the paper) or the paper's raw e_I and e_G (eqs. 6, 18); re-arms the trial."""
+
+    enabled: bool
+
+
+@dataclass(frozen=True)
+class SetNoise:
+    scale: float
+
+
+@dataclass(frozen=True)
+class SetSpeed:
+    iterations_per_s: float | None
+    """None: as fast as possible."""
+
+
+Command = Union[Start, Pause, StepOnce, Reset, SetMethod, SetGains, SetDesiredAxis, SetDesiredPose,
+                ChoosePreset, RandomStart, SetLight, LightStepNow, ScheduleLightStep, ClearLightSteps,
+                SetLightCompensation, SetNoise, SetSpeed]
+
+
+def finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def light_level(level: float) -> float:
+    """``level`` if it is a light level the lab accepts; ValueError otherwise."""
+    lo, hi = LIGHT_RANGE
+    if not (finite(level) and lo <= level <= hi):
+        raise ValueError(f"light level must be a number in [{lo:g}, {hi:g}], not {level!r}")
+    return float(level)
+
+
+def noise_scale(scale: float) -> float:
+    """``scale`` if it is a sensor-noise scale the lab accepts; ValueError otherwise."""
+    lo, hi = NOISE_RANGE
+    if not (finite(scale) and lo <= scale <= hi):
+        raise ValueError(f"noise must be a number in [{lo:g}, {hi:g}], not {scale!r}")
+    return float(scale)
+
+
+def speed_cap(iterations_per_s: float | None) -> float | None:
+    """``iterations_per_s`` if it is a speed cap the lab accepts (None: none); ValueError otherwise."""
+    if iterations_per_s is None:
+        return None
+    lo, hi = SPEED_RANGE
+    if not (finite(iterations_per_s) and lo <= iterations_per_s <= hi):
+        raise ValueError(f"speed must be in [{lo:g}, {hi:g}] iterations/s, not {iterations_per_s!r}")
+    return float(iterations_per_s)

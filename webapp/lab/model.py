@@ -1,0 +1,133 @@
+"""What the servo thread owns: the core's runner, the trial's configuration and what commands change.
+
+Single-threaded: only the servo thread (:class:`webapp.lab.state.LabState`) touches a
+:class:`LabModel`; other threads read the :class:`~webapp.lab.snapshot.LabSnapshot` it makes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.hardware.sample import Die
+from core.servo.loop import ServoRunner, TrialConfig
+from core.studies.scenarios import SCENARIOS, scenario_config, z_sweep
+from webapp.lab.lighting import Lighting
+from webapp.lab.notices import Noticeboard
+from webapp.lab.pace import Pace
+from webapp.lab.records import TrialRecorder
+from webapp.lab.settings import LabSettings
+from webapp.lab.snapshot import LabSnapshot, LabStatics
+from webapp.lab.trail import Trail
+
+
+def starting_config(settings: LabSettings) -> TrialConfig:
+    """The first trial's configuration: the scenario's, with the settings' overrides (no light steps:
+    the lab schedules those itself)."""
+    if settings.scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {settings.scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    overrides: dict = {"method": settings.method, "seed": settings.seed, "light_steps": ()}
+    if settings.max_iterations is not None:
+        overrides["max_iterations"] = settings.max_iterations
+    if settings.stop_rule is not None:
+        overrides["stop"] = settings.stop_rule
+    return scenario_config(settings.scenario, **overrides)
+
+
+class LabModel:
+    """The runner and the lab state around it: the configuration, whether it runs, the trial's
+    number, the target's and the light's versions (for the widgets), notices and records."""
+
+    def __init__(self, settings: LabSettings, die: Die | None = None):
+        self.config = starting_config(settings)
+        self.runner = ServoRunner(self.config, die)
+        self.statics = LabStatics.of(self.runner)
+        self.lighting = Lighting(self.runner, SCENARIOS[settings.scenario].light_steps)
+        self.notices = Noticeboard(settings.notices_kept)
+        self.recorder = TrialRecorder(settings.records_dir, self.notices)
+        self.pace = Pace(settings.iterations_per_s)
+        self.start_box = settings.random_start
+        self.rng = np.random.default_rng(settings.seed)
+        """Draws the random starts."""
+        self.running = False
+        self.trial_id = 0
+        self.desired_version = 0
+        self.desired_origin = "reset"
+        self.sweep: tuple[NDArray, NDArray] | None = None
+        self.busy: str | None = None
+        self._version = 0
+        self._record_times: list[float] = []
+        self._trail = Trail()
+
+    def compute_z_sweep(self) -> None:
+        """The G-vs-z curve (Fig. 3), then the trial re-armed to re-seed the noise after its renders."""
+        self.sweep = z_sweep(self.runner.microscope)
+        self.busy = None
+        self.runner.reset(self.config)
+
+    def reset(self, config: TrialConfig) -> None:
+        """Re-arm: new trial with ``config`` (the current state is kept if it is refused)."""
+        r = self.runner
+        before = r.summary() if r.records else None
+        r.reset(config)  # raises UnreachablePose before changing anything
+        self.recorder.close("re-armed before it ended", r.summary if before is None else lambda: before)
+        self.config = config
+        self.running = False
+        self.trial_id += 1
+        self.target_moved("reset")
+        self.lighting.bump()
+        self.pace.clear()
+        self._record_times = []
+
+    def target_moved(self, origin: str) -> None:
+        """Tell the widgets the desired pose changed; ``origin`` says what moved it."""
+        self.desired_version += 1
+        self.desired_origin = origin
+
+    def iterate(self) -> None:
+        """One servo iteration (the light steps due first); a trial that stops says why."""
+        r = self.runner
+        if r.done:
+            self.running = False
+            return
+        self.lighting.apply_due(r.iteration)
+        rec = r.step()
+        now = time.monotonic()
+        self.pace.ticked(now)
+        if rec is not None:
+            self._record_times.append(now)
+            self.recorder.append(rec, self.config, self.trial_id, self.lighting.schedule)
+        if r.done:
+            self.running = False
+            self.recorder.close("converged" if r.converged else "stopped", r.summary)
+            self.notices.post("Trial converged" if r.converged else "Trial stopped",
+                              f"iteration {r.iteration}: {r.stop_reason}", "info" if r.converged else "warning")
+
+    def note(self, what: str, value) -> None:
+        """A change made while the trial runs, in its saved records."""
+        self.recorder.note(self.runner.iteration, what, value)
+
+    def shut_down(self) -> None:
+        self.recorder.close("the lab was shut down", self.runner.summary)
+
+    def snapshot(self) -> LabSnapshot:
+        r = self.runner
+        self._version += 1
+        return LabSnapshot(
+            version=self._version, trial_id=self.trial_id, iteration=r.iteration, running=self.running,
+            done=r.done, converged=r.converged, stop_reason=r.stop_reason, config=self.config,
+            gains=r.gains, light_level=self.lighting.level, noise=float(r.microscope.noise_scale),
+            iterations_per_s=self.pace.iterations_per_s, light_schedule=self.lighting.schedule,
+            pose=tuple(float(v) for v in r.stage.pose()),
+            desired_pose=tuple(float(v) for v in self.config.desired),
+            desired_version=self.desired_version, desired_origin=self.desired_origin,
+            light_version=self.lighting.version, records=tuple(r.records),
+            record_times=tuple(self._record_times), live_image=r.last_image,
+            desired_image=r.desired_image, error_image=r.error_image(),
+            trajectory_camera=self._trail.update(r.trajectory, self.trial_id),
+            loop_rate_hz=self.pace.rate(), z_sweep=self.sweep, notices=self.notices.all(),
+            busy=self.busy, refining_since=r.refining_since, z_source=r.z_source, xy_source=r.xy_source,
+            residual_ratio=r.residual_ratio,
+        )

@@ -1,0 +1,91 @@
+"""What the servo thread publishes: the lab's fixed geometry and immutable views of its state.
+
+Units: SI poses (m, rad) like the core.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.hardware.sample import Die
+from core.servo.control import Gains
+from core.servo.loop import IterationRecord, ServoRunner, TrialConfig
+from webapp.lab.notices import Notice
+
+
+@dataclass(frozen=True)
+class LabStatics:
+    """What never changes while the lab runs: the stage model and the microscope's geometry."""
+
+    geometry: object
+    """core.hardware.stage.HexapodGeometry (frozen, read-only arrays)."""
+    limits: object
+    """core.hardware.stage.StageLimits."""
+    T_Fc: NDArray[np.float64]
+    """Camera pose in the stage base frame F."""
+    T_PD: NDArray[np.float64]
+    """Die top-face frame in the platform frame."""
+    die: Die
+    image_size: tuple[int, int]
+    """(width, height) in pixels."""
+    pixel_m: float
+    projection_distance_m: float
+
+    @classmethod
+    def of(cls, runner: ServoRunner) -> LabStatics:
+        m, stage = runner.microscope, runner.stage
+        o = m.config.optics
+        return cls(stage.geometry, stage.limits, m.T_Fc.copy(), m.T_PD.copy(), m.die, (o.width_px, o.height_px),
+                   o.pixel_m, o.projection_distance_m)
+
+
+@dataclass(frozen=True)
+class LabSnapshot:
+    """An immutable view of the lab, published by the servo thread."""
+
+    version: int
+    trial_id: int
+    iteration: int
+    running: bool
+    done: bool
+    converged: bool
+    stop_reason: str | None
+    config: TrialConfig
+    gains: Gains
+    light_level: float
+    noise: float
+    iterations_per_s: float | None
+    light_schedule: tuple[tuple[int, float], ...]
+    pose: tuple[float, ...]
+    """Current stage pose (m, rad)."""
+    desired_pose: tuple[float, ...]
+    desired_version: int
+    desired_origin: str
+    """What last set the desired pose: "slider", "gizmo", "clamp", "reset", ..."""
+    light_version: int
+    """Bumped when the lab itself changed the light (steps, resets), not a slider."""
+    records: tuple[IterationRecord, ...]
+    record_times: tuple[float, ...]
+    """time.monotonic() when each record was made (same length as ``records``)."""
+    live_image: NDArray[np.uint8] | None
+    desired_image: NDArray[np.float32]
+    error_image: NDArray[np.float32] | None
+    trajectory_camera: NDArray[np.float64]
+    """(N, 3) die positions in the camera frame (m), one per iteration."""
+    loop_rate_hz: float
+    z_sweep: tuple[NDArray[np.float64], NDArray[np.float64]] | None
+    """(stage z in m, G per pixel) of Fig. 3, or None until computed."""
+    notices: tuple[Notice, ...]
+    busy: str | None = None
+    """What the servo thread is doing when it is not servoing ("computing the z sweep")."""
+    refining_since: int | None = None
+    """Iteration at which the trial's low-gain refinement phase began (None before)."""
+    z_source: str = ""
+    """What drove z in the last iteration (:attr:`core.servo.ServoRunner.z_source`)."""
+    xy_source: str = ""
+    """What drove x, y in the last iteration (:attr:`core.servo.ServoRunner.xy_source`)."""
+    residual_ratio: float | None = None
+    """The last e_I^2 over what the sensor noise explains (:attr:`core.servo.ServoRunner.residual_ratio`)."""

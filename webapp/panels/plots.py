@@ -1,0 +1,111 @@
+"""The uPlot charts: stage velocities and pose error (Fig. 4a, b), |error| on a log axis, e_I and
+e_G (Fig. 4c), the light level, and G against z (Fig. 3) with a marker at the current z."""
+
+from __future__ import annotations
+
+import numpy as np
+import viser
+from numpy.typing import NDArray
+
+from core.servo.loop import POSE_UNITS
+from webapp.lab.snapshot import LabSnapshot
+from webapp.panels.layout import PanelLayout
+
+_XYZ = ("#d62728", "#2ca02c", "#1f77b4")
+_X_LINEAR = {"x": {"time": False}}  # uPlot takes x for time otherwise
+_LOG = {"distr": 3, "log": 10}
+_QUIET = {"show": False}
+
+LOG_ERROR_FLOOR = np.array([1e-4] * 3 + [1e-6] * 3)
+"""Least |pose error| the log plot shows (µm, °): a tenth of the stage's 1 nm step and below its
+1 µrad (6e-5°); the records' rounding gives exact zeros, which a log axis cannot show."""
+
+
+def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[dict, ...]:
+    out: list[dict] = [{"label": "iteration"}]
+    for i, n in enumerate(names):
+        rot = i >= 3
+        out.append({"label": f"{n} ({unit_r if rot else unit_t})", "stroke": _XYZ[i % 3], "width": 1.5,
+                    "scale": "r" if rot else "t", **({"dash": (6, 3)} if rot else {})})
+    return tuple(out)
+
+
+def _two_axes(label_t: str, label_r: str) -> tuple[dict, ...]:
+    return ({"label": "iteration"}, {"scale": "t", "label": label_t, "size": 55},
+            {"scale": "r", "label": label_r, "side": 1, "grid": {"show": False}, "size": 45})
+
+
+def _empty(n: int) -> tuple[NDArray[np.float64], ...]:
+    """One blank point: viser's uPlot keeps the x range relative to the data, and an empty
+    x array would poison that range with NaN for good. uPlot skips NaN when auto-ranging."""
+    return (np.zeros(1), *(np.full(1, np.nan) for _ in range(n - 1)))
+
+
+def _pose_plot(gui: viser.GuiApi, title: str, names: tuple[str, ...], units: tuple[str, str],
+               axis_labels: tuple[str, str], scale: dict, height: int) -> viser.GuiUplotHandle:
+    """Six series, translations (solid, left axis) and rotations (dashed, right axis)."""
+    return gui.add_uplot(_empty(7), _six_series(*units, names), title=title,
+                         scales={**_X_LINEAR, "t": scale, "r": scale}, axes=_two_axes(*axis_labels), legend=_QUIET,
+                         height=height)
+
+
+class PlotsPanel:
+    """The rolling plots of the last ``plot_window`` iterations, and the G-vs-z curve."""
+
+    def __init__(self, gui: viser.GuiApi, layout: PanelLayout):
+        self._window = layout.plot_window
+        h = layout.plot_height_px
+        auto = {"auto": True}
+        gui.add_markdown("<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
+                         "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), "
+                         "dashed: rotation about it (right axis)")
+        self.velocity_plot = _pose_plot(gui, "Stage velocities (Fig. 4a)", ("vx", "vy", "vz", "wx", "wy", "wz"),
+                                        ("µm/s", "°/s"), ("µm/s", "°/s"), auto, h)
+        self.error_plot = _pose_plot(gui, "Pose error (Fig. 4b)", ("x", "y", "z", "rx", "ry", "rz"), ("µm", "°"),
+                                     ("µm", "°"), auto, h)
+        self.log_error_plot = _pose_plot(gui, "|Pose error|, log: the convergence",
+                                         ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|"), ("µm", "°"), ("|µm|", "|°|"),
+                                         _LOG, h)
+        self.feature_plot = gui.add_uplot(
+            _empty(3), ({"label": "iteration"},
+                        {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
+                        {"label": "e_G/px (grey²/px²)", "stroke": "#ff7f0e", "width": 1.5, "scale": "eG"}),
+            title="e_I and e_G per pixel (Fig. 4c, log)", scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
+            axes=({"label": "iteration"}, {"scale": "eI", "label": "e_I/px", "size": 55},
+                  {"scale": "eG", "label": "e_G/px", "side": 1, "grid": {"show": False}, "size": 50}),
+            legend={"live": False}, height=h)
+        self.light_plot = gui.add_uplot(
+            _empty(2), ({"label": "iteration"}, {"label": "light level", "stroke": "#bcbd22", "width": 2}),
+            title="Light level", scales=_X_LINEAR,
+            axes=({"label": "iteration"}, {"size": 45}), legend=_QUIET, height=max(90, h - 25))
+        self.sweep_plot = gui.add_uplot(
+            _empty(3), ({"label": "stage z (µm)"},
+                        {"label": "G/px at z", "stroke": "#17becf", "width": 1.5},
+                        {"label": "G/px now", "stroke": "#d62728", "width": 0, "auto": False,
+                         "points": {"show": True, "size": 10, "space": 0, "fill": "#d62728"}}),
+            title="G vs z (Fig. 3), marker at the current z", scales={**_X_LINEAR, "y": _LOG},
+            axes=({"label": "stage z (µm)"}, {"label": "G/px", "size": 50}), legend={"live": False}, height=h)
+
+    def show(self, snap: LabSnapshot) -> None:
+        recs = snap.records[-self._window:]
+        if recs:
+            it = np.array([r.iteration for r in recs], float)
+            v = np.array([r.v for r in recs], float) / POSE_UNITS
+            e = np.array([r.error_um_deg for r in recs], float)
+            eI = np.maximum(np.array([r.eI_per_pixel for r in recs], float), 1e-12)
+            eG = np.maximum(np.array([r.eG_per_pixel for r in recs], float), 1e-12)
+            self.velocity_plot.data = (it, *v.T)
+            self.error_plot.data = (it, *e.T)
+            self.log_error_plot.data = (it, *np.maximum(np.abs(e), LOG_ERROR_FLOOR).T)
+            self.feature_plot.data = (it, eI, eG)
+            self.light_plot.data = (it, np.array([r.light_level for r in recs], float))
+        else:
+            self.velocity_plot.data = self.error_plot.data = self.log_error_plot.data = _empty(7)
+            self.feature_plot.data = _empty(3)
+            self.light_plot.data = _empty(2)
+        if snap.z_sweep is not None:
+            zs, G = snap.z_sweep
+            marker = np.full(len(zs), np.nan)
+            if recs:  # the G measured last, at the stage z where it was measured
+                marker[int(np.argmin(np.abs(zs - recs[-1].pose[2])))] = recs[-1].G_per_pixel
+            self.sweep_plot.data = (zs / POSE_UNITS[2], np.asarray(G, float), marker)
