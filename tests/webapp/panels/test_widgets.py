@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from core.servo.loop import POSE_UNITS
 from webapp.lab.commands import LIGHT_RANGE, NOISE_RANGE
 from webapp.panels.controls import GAIN_RANGES, POSE_RANGES, SPEED
-from webapp.panels.widgets import checked_number
+from webapp.panels.widgets import Changes, checked_number
 
 HYPO = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -104,3 +104,9 @@ def test_checked_number():
     assert checked_number(-2, 0, 1)[0] == 0.0
     for bad in (math.nan, math.inf, "x", None):
         assert checked_number(bad, 0, 1)[0] is None
+
+
+def test_changes_tell_what_was_not_shown_yet():
+    shown = Changes()
+    assert shown.new("light", 1) and not shown.new("light", 1)
+    assert shown.new("light", 2) and shown.new("method", 2)
