@@ -3,13 +3,7 @@
 from __future__ import annotations
 
 from core.studies.scenarios import SCENARIOS
-from webapp.lab.commands import (
-    ChoosePreset,
-    SetGains,
-    SetLightCompensation,
-    SetMethod,
-    SetNoise,
-)
+from webapp.lab.commands import ChoosePreset, SetGains, SetLightCompensation, SetMethod, SetNoise
 
 
 def test_preset_method_gains_noise(fresh):

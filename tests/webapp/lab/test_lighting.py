@@ -2,14 +2,7 @@
 
 from __future__ import annotations
 
-from webapp.lab.commands import (
-    ClearLightSteps,
-    LightStepNow,
-    Reset,
-    ScheduleLightStep,
-    SetLight,
-    StepOnce,
-)
+from webapp.lab.commands import ClearLightSteps, LightStepNow, Reset, ScheduleLightStep, SetLight, StepOnce
 
 
 def test_light_now_schedule_and_reset(fresh):

@@ -4,12 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from webapp.lab.commands import (
-    Pause,
-    SetGains,
-    SetSpeed,
-    Start,
-)
+from webapp.lab.commands import Pause, SetGains, SetSpeed, Start
 from webapp.lab.pace import Pace
 
 

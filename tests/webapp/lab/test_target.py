@@ -12,14 +12,7 @@ from hypothesis import strategies as st
 from core.hardware.stage import HexapodGeometry, StageLimits
 from core.studies.scenarios import SCENARIOS
 from tests.webapp.lab.conftest import FAST, last_notice
-from webapp.lab.commands import (
-    Pause,
-    RandomStart,
-    SetDesiredAxis,
-    SetDesiredPose,
-    SetSpeed,
-    Start,
-)
+from webapp.lab.commands import Pause, RandomStart, SetDesiredAxis, SetDesiredPose, SetSpeed, Start
 from webapp.lab.state import LabState
 from webapp.lab.target import pose_in_reach
 
