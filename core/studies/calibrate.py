@@ -52,12 +52,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from core.blur import gaussian_blurs
-from core.servo.features import (
-    DERIVATIVE_NOISE_GAIN,
-    DefocusModel,
-    crop,
-    gradient_energy,
-)
+from core.servo.features import DERIVATIVE_NOISE_GAIN, DefocusModel, crop, gradient_energy
 
 IMAGE_SUFFIXES = (".png", ".pgm", ".tif", ".tiff", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov")
@@ -438,7 +433,8 @@ def write_simulated_zstack(directory: str | Path, z_from_m: float, z_to_m: float
     """Render the simulated microscope at stage poses (0, 0, z, 0, 0, 0) into ``directory``,
     one ``z_<z>um<suffix>`` file per z. The focus is at z = 0 (``focus_at`` the home pose) and
     m of eq. 15 is ``m_px_per_m``: what :func:`calibrate` should recover."""
-    from core.servo.loop import TrialConfig, build_microscope
+    from core.servo.config import TrialConfig
+    from core.trial import build_microscope
 
     microscope = build_microscope(TrialConfig(width_px=width_px, height_px=height_px,
                                               defocus_px_per_m=m_px_per_m, noise=noise, seed=seed))
