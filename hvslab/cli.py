@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.servo.laws import LAWS
 from hvslab.arguments import finite_number, whole_number
 
 
@@ -77,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("trial", help="run one servo trial")
     t.add_argument("--scenario", default="paper-6dof")
-    t.add_argument("--method", choices=("hybrid", "intensity"), default="hybrid")
+    t.add_argument("--method", choices=tuple(LAWS), default="hybrid",
+                   help="the control law (default hybrid: the paper's eqs. 27-28)")
     t.add_argument("--start", type=_vector, help="start offset from the desired pose: x,y,z µm, rx,ry,rz deg")
     t.add_argument("--desired", type=_vector, help="desired stage pose: x,y,z µm, rx,ry,rz deg")
     t.add_argument("--light-step", type=_light_step, action="append", help="ITER:LEVEL, repeatable")

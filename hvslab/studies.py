@@ -32,6 +32,7 @@ from core.studies.reproduce import (
     results_table,
 )
 from core.studies.sweep import (
+    ALL_METHODS,
     DEFAULT_MAX_ITERATIONS,
     METHODS,
     SUCCESS_DEG,
@@ -48,7 +49,6 @@ from core.studies.sweep import (
     summarize,
 )
 from hvslab.arguments import finite_number, whole_number
-
 
 RESULTS_BEGIN, RESULTS_END = "<!-- results:begin -->", "<!-- results:end -->"
 """The README's generated results block lies between these two lines."""
@@ -124,8 +124,8 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
 
 def _methods(text: str) -> tuple[str, ...]:
     ms = tuple(m.strip() for m in text.split(",") if m.strip())
-    if not ms or any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
-        raise argparse.ArgumentTypeError(f"{text!r}: give distinct methods among {','.join(METHODS)}")
+    if not ms or any(m not in ALL_METHODS for m in ms) or len(set(ms)) != len(ms):
+        raise argparse.ArgumentTypeError(f"{text!r}: give distinct methods among {','.join(ALL_METHODS)}")
     return ms
 
 

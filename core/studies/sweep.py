@@ -50,6 +50,7 @@ import numpy as np
 from core.hardware.sample import DieSpec, procedural_die
 from core.hardware.stage import AXES, StageLimits, UnreachablePose
 from core.servo.config import TrialConfig
+from core.servo.laws import LAWS
 from core.trial import ServoRunner
 from core.units import POSE_UNITS
 
@@ -66,6 +67,8 @@ PAPER_BOX_UM_DEG = (500.0, 1000.0, 2000.0, 0.1, 0.1, 2.0)
 """Half-widths of the paper's start box, µm and degrees: the Sec. IV-B start offsets (the paper
 gives no ry offset; ry takes rx's 0.1°, an assumption)."""
 METHODS = ("hybrid", "intensity")
+"""The sweep's default laws: the paper's two."""
+ALL_METHODS = tuple(LAWS)
 DEFAULT_MAX_ITERATIONS = 300
 SUCCESS_UM, SUCCESS_DEG = 5.0, 0.05
 """A trial succeeds when it converged and its final true error is within these on every axis
@@ -169,8 +172,8 @@ def make_specs(n: int, boxes: Iterable[Box] | None = None, methods: Iterable[str
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"--n must be a whole number >= 1, not {n!r}")
     methods = list(methods)
-    if not methods or len(set(methods)) != len(methods) or any(m not in METHODS for m in methods):
-        raise ValueError(f"methods must be distinct names among {', '.join(METHODS)}, not {','.join(methods)!r}")
+    if not methods or len(set(methods)) != len(methods) or any(m not in ALL_METHODS for m in methods):
+        raise ValueError(f"methods must be distinct names among {', '.join(ALL_METHODS)}, not {','.join(methods)!r}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a whole number >= 0, not {seed!r}")
     desired = tuple(float(v) for v in desired)

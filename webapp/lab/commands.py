@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Union
+from typing import Union
 
-Method = Literal["hybrid", "intensity"]
-METHODS: tuple[str, ...] = ("hybrid", "intensity")
+from core.servo.laws import LAWS
+
+Method = str
+METHODS: tuple[str, ...] = tuple(LAWS)
+"""The laws the lab offers: every registered one (:data:`core.servo.laws.LAWS`)."""
 LIGHT_RANGE = (0.2, 2.0)
 """Light levels the lab accepts (the issue's slider range)."""
 NOISE_RANGE = (0.0, 3.0)
