@@ -11,12 +11,14 @@ from core.servo.laws.base import (
     LawInput,
     ZCommand,
 )
+from core.servo.laws.gauss_newton import GaussNewtonLaw
 from core.servo.laws.hybrid import HybridLaw
 from core.servo.laws.intensity import IntensityLaw
 
 LAWS: dict[str, type[ControlLaw]] = {
     HybridLaw.name: HybridLaw,
     IntensityLaw.name: IntensityLaw,
+    GaussNewtonLaw.name: GaussNewtonLaw,
 }
 """Every law a trial can run, by ``TrialConfig.method``."""
 
