@@ -25,6 +25,7 @@ from core.hardware.microscope import (
 )
 from core.hardware.sample import Die, procedural_die
 from core.hardware.stage import SimulatedHexapod
+from core.servo import report
 from core.servo.calibration import Calibration, SensorNoise
 from core.servo.config import TrialConfig
 from core.servo.loop import ServoLoop
@@ -248,7 +249,7 @@ class ServoRunner:
 
     @property
     def trajectory(self) -> list[Array]:
-        return self.loop.trajectory
+        return self.loop.history.trajectory
 
     @property
     def refining_since(self) -> int | None:
@@ -260,15 +261,15 @@ class ServoRunner:
 
     @property
     def z_source(self) -> str:
-        return self.loop.z_source
+        return report.z_source(self.loop)
 
     @property
     def xy_source(self) -> str:
-        return self.loop.xy_source
+        return report.xy_source(self.loop)
 
     @property
     def target_blur_px(self) -> float:
         return self.loop.reference.target_blur_px
 
     def error_image(self) -> NDArray[np.float32] | None:
-        return self.loop.error_image()
+        return report.error_image(self.loop)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -44,3 +44,25 @@ class IterationRecord:
         if not (math.isfinite(v[0]) and v[0] >= 0 and v[0] == int(v[0])):
             raise ValueError(f"the iteration must be a whole number >= 0, not {values[0]!r}")
         return cls(int(v[0]), tuple(v[1:7]), tuple(v[7:13]), *v[13:22], tuple(v[22:28]))
+
+
+@dataclass
+class TrialHistory:
+    """The records of a trial so far, with the light epoch each was taken in (a light change
+    starts a new epoch: z and G across it are not compared)."""
+
+    records: list[IterationRecord] = field(default_factory=list)
+    epochs: list[int] = field(default_factory=list)
+    trajectory: list = field(default_factory=list)
+    """The die's true position in the camera frame per iteration (m), where an observer gives it."""
+
+    def append(self, record: IterationRecord, epoch: int) -> None:
+        self.records.append(record)
+        self.epochs.append(epoch)
+
+    def z_m(self) -> list[float]:
+        """The stage's reported z per iteration (m)."""
+        return [r.pose[2] for r in self.records]
+
+    def G(self) -> list[float]:
+        return [r.G_per_pixel for r in self.records]

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from core.hardware.stage import AXES
 from core.units import POSE_UNITS, UM
 
+QUANTISATION_VARIANCE_GREY2 = 1.0 / 12.0
+"""Variance of 8-bit rounding (grey^2): the least a frame's noise can be."""
 UNREFINED_DITHER_PX = 0.016
 """Focus-peak dither (px of blur) without a refinement phase: 0.4 µm at m = 40 px/mm."""
 
@@ -235,3 +238,37 @@ def unfinished(policy: StopPolicy, G_last: float | None, G_desired: float, resid
         parts.append(f"the intensity error is {residual_ratio:.1f}x what the sensor noise explains: the image does "
                      "not match I*")
     return "; ".join(parts) or "the stop test's window was not yet full"
+
+
+def residual_ratio(eI: float, frame_noise_var: float, light_gain: float, desired_noise_var: float) -> float:
+    """e_I^2 per pixel (eq. 6) over what the sensor noise alone leaves at a perfect match: the
+    frame's noise variance over the light gain squared plus I*'s own over its frames."""
+    expected = frame_noise_var / light_gain**2 + desired_noise_var
+    return eI / max(expected, QUANTISATION_VARIANCE_GREY2)
+
+
+def verdict(policy: StopPolicy, out, eI: float, iteration: int, z: ZStatus | None, reference_version: int,
+            ratio: Callable[[], float], z_m: list[float], G: list[float], epochs: list[int]) -> Verdict | None:
+    """Converged, stalled or diverged (with the reason), refine (the window first settled), or None.
+
+    ``ratio`` gives :func:`residual_ratio` of this iteration, asked only once the steps settled.
+    """
+    rule = policy.rule
+    settled = policy.settled(policy.axes_within(out, z), iteration)
+    if settled is not None and settled.refine:
+        return settled
+    if settled is not None:
+        r = ratio()
+        if r > rule.residual_ratio:
+            return Verdict(reason=f"stalled: the steps settled, but the intensity error is {r:.1f}x what the "
+                           "sensor noise explains: the image does not match I* (a light change with light "
+                           "compensation off, an occlusion, another sample?)")
+        refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
+        held = [AXES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
+        unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
+        return Verdict(reason=f"converged: remaining error within tolerance or noise on every axis{refined}"
+                       f"{unresolved}", converged=True)
+    if policy.diverging(eI, reference_version):
+        return Verdict(reason=f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
+    drift = defocus_drift(rule, z_m, G, epochs)
+    return Verdict(reason=f"diverged: {drift}") if drift else None

@@ -52,7 +52,12 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from core.blur import gaussian_blurs
-from core.servo.features import DERIVATIVE_NOISE_GAIN, DefocusModel, crop, gradient_energy
+from core.servo.features import (
+    DERIVATIVE_NOISE_GAIN,
+    DefocusModel,
+    crop,
+    gradient_energy,
+)
 
 IMAGE_SUFFIXES = (".png", ".pgm", ".tif", ".tiff", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov")

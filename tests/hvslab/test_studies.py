@@ -10,7 +10,13 @@ import pytest
 
 from core.studies.reproduce import results_page, results_table
 from hvslab import studies
-from hvslab.studies import RESULTS_BEGIN, RESULTS_END, results_block, update_docs, with_results_block
+from hvslab.studies import (
+    RESULTS_BEGIN,
+    RESULTS_END,
+    results_block,
+    update_docs,
+    with_results_block,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 

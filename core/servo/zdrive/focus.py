@@ -2,11 +2,37 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
 from core.servo.features import GradientEnergyFeature, GradientEnergyMeasurement
 from core.servo.laws.base import Gains, ZCommand
 from core.servo.stop import StopRule, ZStatus
 from core.servo.zdrive.peak import FocusPeak
 from core.servo.zdrive.side import FocusSide
+
+ALIGNED_SHIFT_M = 1e-6
+ALIGNED_ROTATION_RAD = 0.01 * math.pi / 180.0
+"""Focus-peak samples are kept while x, y are within ALIGNED_SHIFT_M and rz (and at least rx, ry,
+see :func:`aligned_tilt_rad`) within ALIGNED_ROTATION_RAD: only samples of an aligned image lie
+on one G(z) curve (a residual tilt or shift lowers G as defocus would)."""
+
+
+def aligned(remaining, unresolved: NDArray[np.bool_], tilt_rad: float = ALIGNED_ROTATION_RAD) -> bool:
+    """The intensity axes' remaining-error estimates (view-centred twist axes, m, rad) are within
+    :data:`ALIGNED_SHIFT_M` in x, y, ``tilt_rad`` in rx, ry and :data:`ALIGNED_ROTATION_RAD` in
+    rz, ignoring the ``unresolved`` axes (those the observability gate left undriven)."""
+    tolerance = np.array([ALIGNED_SHIFT_M, ALIGNED_SHIFT_M, np.inf, tilt_rad, tilt_rad, ALIGNED_ROTATION_RAD])
+    return bool(np.all((np.abs(remaining) < tolerance) | unresolved))
+
+
+def aligned_tilt_rad(dither_m: float, view_half_extent_m: float) -> float:
+    """The rx, ry residual up to which focus-peak samples are kept (rad): a tilt theta spreads
+    the die's depth across the view by theta h (h the view's larger half extent at the focal
+    plane), kept to a quarter of the focus dither in z, and never below 0.01°."""
+    return max(ALIGNED_ROTATION_RAD, 0.25 * dither_m / view_half_extent_m)
 
 
 class FocusDrive:
@@ -18,8 +44,10 @@ class FocusDrive:
     steps onto it with an alternating dither that keeps sampling both sides.
     """
 
-    def __init__(self, gradient: GradientEnergyFeature, peak: FocusPeak, side: FocusSide, rule: StopRule):
+    def __init__(self, gradient: GradientEnergyFeature, peak: FocusPeak, side: FocusSide, rule: StopRule,
+                 view_half_extent_m: float):
         self.gradient, self.peak, self.side, self.rule = gradient, peak, side, rule
+        self.tilt_tolerance_rad = aligned_tilt_rad(peak.dither_m, view_half_extent_m)
         self.z_peak: float | None = None
         """The fitted focus (m, focus coordinate) while it drives z, else None."""
         self.z_std = 0.0
@@ -64,3 +92,9 @@ class FocusDrive:
                 and self.z_std * self.gradient.m <= rule.peak_converged_std_px
                 and abs(focus_h - self.z_peak) <= self.peak.dither_m + rule.noise_sigmas * self.z_std)
         return ZStatus(done, self.z_peak is not None)
+
+    def sample(self, focus_h: float, meas: GradientEnergyMeasurement, remaining, unresolved) -> None:
+        """Keep (focus_h, G) for the focus-peak fit when the intensity axes' ``remaining``
+        estimates (a few iterations' mean) say the image is aligned, ``unresolved`` axes aside."""
+        if aligned(remaining, unresolved, self.tilt_tolerance_rad):
+            self.peak.add(focus_h, meas.G, meas.sigma_px)

@@ -12,7 +12,24 @@ from hypothesis import strategies as st
 from core.blur import gaussian_blur
 from core.geometry import rotation_from_rotvec
 from core.servo.config import TrialConfig
-from core.servo.features import DERIVATIVE_NOISE_GAIN, DefocusModel, DefocusPlane, GradientEnergyFeature, Intrinsics, LuminanceMoments, PhotometricFeature, coarse_match, crop, defocus_interaction, feature_gradient, gradient_energy, image_gradient, luminance_interaction, plane_depth_rates, spatial_dG_dsigma
+from core.servo.features import (
+    DERIVATIVE_NOISE_GAIN,
+    DefocusModel,
+    DefocusPlane,
+    GradientEnergyFeature,
+    Intrinsics,
+    LuminanceMoments,
+    PhotometricFeature,
+    coarse_match,
+    crop,
+    defocus_interaction,
+    feature_gradient,
+    gradient_energy,
+    image_gradient,
+    luminance_interaction,
+    plane_depth_rates,
+    spatial_dG_dsigma,
+)
 from core.servo.laws import Gains, HybridLaw
 from core.servo.zdrive.peak import FocusPeak
 from core.servo.zdrive.side import FocusSide

@@ -13,11 +13,11 @@ import pytest
 from core.hardware.stage import AXES, UnreachablePose
 from core.servo.config import TrialConfig
 from core.servo.laws import Gains
-from core.servo.loop import aligned
-from core.servo.targets import pose_problem
-from core.servo.teaching import z_step_frames
 from core.servo.record import IterationRecord
 from core.servo.stop import StopRule
+from core.servo.targets import pose_problem
+from core.servo.teaching import z_step_frames
+from core.servo.zdrive.focus import aligned
 from core.studies.scenarios import offsets_from_um_deg, scenario_config
 from core.trial import ServoRunner
 from hvslab.cli import UsageError, write_records
@@ -567,17 +567,17 @@ def test_the_tilt_tolerance_keeps_the_depth_spread_to_a_quarter_of_the_dither(sm
 
     o = small_runner.microscope.config.optics
     h = 0.5 * max(o.width_px, o.height_px) * o.pixel_m
-    theta = small_runner.loop.aligned_tilt_rad()
+    theta = small_runner.loop.drive.tilt_tolerance_rad
     assert theta * h == pytest.approx(0.25 * small_runner.loop.peak.dither_m)
     assert theta == pytest.approx(0.057 * math.pi / 180, rel=0.01)
     small_runner.reset(replace(small_runner.config, defocus_px_per_m=10e3))
-    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(theta)
+    assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(theta)
     small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
-    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(3 * theta)
+    assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(3 * theta)
     unrefined = replace(small_runner.config, defocus_px_per_m=40e3, projection_distance_m=0.1,
                         stop=replace(small_runner.config.stop, refine_iterations=0))
     small_runner.reset(unrefined)  # the narrow dither, 0.4 µm, would give 0.0072°: below the floor
-    assert small_runner.loop.aligned_tilt_rad() == pytest.approx(0.01 * math.pi / 180)
+    assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(0.01 * math.pi / 180)
 
 
 def _final_tilt_and_z(config) -> tuple[float, float, ServoRunner]:
@@ -657,14 +657,14 @@ def test_sub_resolution_steps_accumulate_in_the_setpoint(small_runner):
     r = small_runner
     res = np.asarray(r.stage.limits.resolution)
     q0 = r.stage.pose()
-    r.loop._setpoint = None
+    r.loop.setpoint.last = None
     for _ in range(4):
-        base = r.loop._command_base(r.stage.pose())
-        r.loop._setpoint = base + np.array([0, 0, 0, 0, 0, 0.3 * res[5]])
-        r.stage.move_to(r.loop._setpoint)
+        base = r.loop.setpoint.base(r.stage.pose())
+        r.loop.setpoint.last = base + np.array([0, 0, 0, 0, 0, 0.3 * res[5]])
+        r.stage.move_to(r.loop.setpoint.last)
     assert r.stage.pose()[5] - q0[5] == pytest.approx(res[5], abs=1e-12)  # 1.2 µrad → one step
     r.stage.move_to(q0 + np.array([5 * res[0], 0, 0, 0, 0, 0]))  # moved by something else
-    assert np.array_equal(r.loop._command_base(r.stage.pose()), r.stage.pose())
+    assert np.array_equal(r.loop.setpoint.base(r.stage.pose()), r.stage.pose())
 
 
 @pytest.mark.parametrize("compensated", [True, False])
