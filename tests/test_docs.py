@@ -1,7 +1,7 @@
 """The README and docs/: short enough, their links and code references resolve, nothing listed is missing.
 
-Names change (core/servo is being redesigned): a reference here that no longer imports is a
-page to fix, and the failure says which page and which name.
+Names change as the code moves: a reference here that no longer imports is a page to fix, and
+the failure says which page and which name.
 """
 
 from __future__ import annotations
@@ -102,10 +102,11 @@ def test_every_relative_link_resolves(page):
 
 
 def test_the_reference_checker_can_fail():
-    assert code_references("`core.servo.loop.ServoRunner.run()` and `hvslab serve`\n```\ncore.nothing\n```") == [
-        "core.servo.loop.ServoRunner.run"]
-    assert resolve("core.servo.loop.ServoRunner.run") is not None
-    for bad in ("core.servo.loop.NoSuchRunner", "core.no_such_module.x", "core.servo.loop.ServoRunner.nothing"):
+    assert code_references("`core.trial.ServoRunner.run()` and `hvslab serve`\n```\ncore.nothing\n```") == [
+        "core.trial.ServoRunner.run"]
+    assert resolve("core.trial.ServoRunner.run") is not None
+    for bad in ("core.trial.NoSuchRunner", "core.no_such_module.x", "core.trial.ServoRunner.nothing",
+                "core.servo.loop.ServoRunner"):
         with pytest.raises((ImportError, AttributeError)):
             resolve(bad)
 
