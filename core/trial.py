@@ -201,7 +201,7 @@ class ServoRunner:
             "iterations": self.iteration,
             "stop_reason": self.stop_reason,
             "method": self.config.method,
-            "scenario": self.config.scenario,
+            "scenario": self.config.scenario.name,
             "final_error": dict(zip(keys, (float(v) for v in self.pose_error()))),
             "gains": asdict(self.gains),
         }

@@ -223,7 +223,7 @@ def cmd_trial(args) -> int:
 
         c = runner.config
         fig4(args.plot, trial_result("trial", "hvslab trial", runner),
-             title=f"{c.scenario} · {c.method} (seed {c.seed})")
+             title=f"{c.scenario.name} · {c.method} (seed {c.seed})")
     if args.json:
         print(json.dumps(summary))
     else:
@@ -236,7 +236,7 @@ def cmd_sweep_z(args) -> int:
     from core.studies.scenarios import z_sweep
     from core.trial import build_microscope
 
-    zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed,
+    zs, G = z_sweep(build_microscope(TrialConfig.build(noise=args.noise, seed=args.seed,
                                                  defocus_px_per_m=args.defocus_gain * 1e3)))
     if args.json:
         print(json.dumps({"z_um": [round(z * 1e6, 3) for z in zs], "G_per_pixel": [float(g) for g in G]}))

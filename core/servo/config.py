@@ -1,9 +1,13 @@
-"""Trial configuration: the control law's settings and the whole trial's (SI units)."""
+"""A trial's configuration in four frozen parts: the microscope, the law, the stop policy and the
+scenario (start, target, light schedule); SI units. It saves to and loads from TOML."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +37,16 @@ class LawConfig:
     initial_smoothing_px: float = 64.0
     desired_frames: int = 8
 
+    def __post_init__(self) -> None:
+        if self.method not in LAWS:
+            raise ValueError(f"method must be one of {', '.join(LAWS)}, not {self.method!r}")
+        if self.interaction not in ("desired", "current", "mean"):
+            raise ValueError(f"interaction must be desired, current or mean, not {self.interaction!r}")
+        if not (math.isfinite(self.initial_smoothing_px) and self.initial_smoothing_px >= 0):
+            raise ValueError("initial smoothing must be a finite number >= 0 px")
+        if self.desired_frames < 1:
+            raise ValueError("desired frames must be >= 1")
+
     @property
     def z_from_gradient(self) -> bool:
         return LAWS[self.method].z_from_gradient
@@ -44,58 +58,24 @@ class LawConfig:
 
 
 @dataclass(frozen=True)
-class TrialConfig:
-    """Everything that defines a trial. Poses are stage poses (m, rad)."""
+class MicroscopeSettings:
+    """The simulated microscope and its sensor (:func:`core.trial.build_microscope`)."""
 
-    desired: tuple[float, ...] = (0.0,) * 6
-    start_offset: tuple[float, ...] = (0.0,) * 6
-    method: str = "hybrid"
-    """A law of :data:`core.servo.laws.LAWS`."""
-    gains: Gains = field(default_factory=Gains)
-    noise: float = 1.0
-    light_level: float = 1.0
-    light_steps: tuple[tuple[int, float], ...] = ()
-    max_iterations: int = 400
-    seed: int = 0
-    interaction: InteractionMode = "desired"
-    light_compensation: bool = True
-    defocus_aware: bool = True
-    """Hybrid only: compare with the desired image blurred to the estimated sigma (eq. 13)."""
-    focus_wobble: bool = False
-    """Hybrid only: read the tilt from the blur the focus dither makes (beyond the paper,
-    :meth:`core.servo.features.PhotometricFeature.wobble_normal_equations`), with the microscope
-    blurring every pixel by its own variance (``Optics.per_pixel_small_blur``). Off by
-    default: it costs ~2 ms an iteration (the render and B^T e)."""
-    initial_smoothing_px: float = 64.0
-    """Hybrid with ``defocus_aware``: extra blur of both images at the start, halved as the
-    alignment settles (coarse-to-fine), so a sharp start far off still converges."""
-    desired_frames: int = 8
-    defocus_px_per_m: float = Optics().defocus_px_per_m
-    """m of eq. 15 for the simulated microscope: the depth of field (blur px per metre of defocus)."""
-    projection_distance_m: float | None = None
-    """The simulated microscope's perspective centre above the focal plane (m); None keeps the
-    microscope's own (0.1 m for the one :func:`build_microscope` makes)."""
     width_px: int = 659
     height_px: int = 494
-    stop: StopRule = field(default_factory=StopRule)
-    scenario: str = "custom"
+    defocus_px_per_m: float = Optics().defocus_px_per_m
+    """m of eq. 15: the depth of field (blur px per metre of defocus)."""
+    projection_distance_m: float | None = None
+    """The perspective centre above the focal plane (m); None keeps the microscope's own (0.1 m)."""
+    noise: float = 1.0
+    """Sensor noise scale: 1 = the data sheet's, 0 = noiseless frames."""
+    light_level: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.method not in LAWS:
-            raise ValueError(f"method must be one of {', '.join(LAWS)}, not {self.method!r}")
-        for name in ("desired", "start_offset"):
-            v = np.asarray(getattr(self, name), float)
-            if v.shape != (6,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"{name} must be 6 finite numbers (x, y, z, rx, ry, rz)")
         if not (math.isfinite(self.noise) and self.noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
         if not (math.isfinite(self.light_level) and self.light_level > 0):
             raise ValueError("light level must be a finite number > 0")
-        for it, level in self.light_steps:
-            if it < 0 or not (math.isfinite(level) and level > 0):
-                raise ValueError(f"light step {it}:{level} needs an iteration >= 0 and a level > 0")
-        if self.max_iterations < 1:
-            raise ValueError("max iterations must be >= 1")
         if not (math.isfinite(self.defocus_px_per_m) and self.defocus_px_per_m > 0):
             raise ValueError("defocus gain m must be a finite number > 0")
         d = self.projection_distance_m
@@ -105,12 +85,171 @@ class TrialConfig:
         if self.width_px < 64 or self.height_px < 64:
             raise ValueError("image size must be at least 64x64")
 
-    @property
-    def law(self) -> LawConfig:
-        """The control law's part of the trial."""
-        return LawConfig(self.method, self.gains, self.interaction, self.light_compensation, self.defocus_aware,
-                         self.focus_wobble, self.initial_smoothing_px, self.desired_frames)
+
+@dataclass(frozen=True)
+class Scenario:
+    """Where a trial starts and ends (stage poses, m and rad) and what happens to the light."""
+
+    name: str = "custom"
+    desired: tuple[float, ...] = (0.0,) * 6
+    start_offset: tuple[float, ...] = (0.0,) * 6
+    """The start pose less the desired one."""
+    light_steps: tuple[tuple[int, float], ...] = ()
+    """(iteration, light level) changes of the scene's light (Sec. IV-D)."""
+    seed: int = 0
+    """The sensor-noise seed."""
+
+    def __post_init__(self) -> None:
+        for name in ("desired", "start_offset"):
+            v = np.asarray(getattr(self, name), float)
+            if v.shape != (6,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be 6 finite numbers (x, y, z, rx, ry, rz)")
+        for it, level in self.light_steps:
+            if it < 0 or not (math.isfinite(level) and level > 0):
+                raise ValueError(f"light step {it}:{level} needs an iteration >= 0 and a level > 0")
 
     @property
     def start(self) -> Array:
         return np.asarray(self.desired, float) + np.asarray(self.start_offset, float)
+
+
+SECTIONS = {"microscope": MicroscopeSettings, "law": LawConfig, "stop": StopRule, "scenario": Scenario}
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """Everything that defines a trial, in four parts. ``TrialConfig.build(noise=0, method=...)``
+    and ``config.updated(...)`` take any part's field by name."""
+
+    scenario: Scenario = field(default_factory=Scenario)
+    microscope: MicroscopeSettings = field(default_factory=MicroscopeSettings)
+    law: LawConfig = field(default_factory=LawConfig)
+    stop: StopRule = field(default_factory=StopRule)
+
+    @classmethod
+    def build(cls, **fields_by_name: Any) -> TrialConfig:
+        return cls().updated(**fields_by_name)
+
+    def updated(self, **fields_by_name: Any) -> TrialConfig:
+        """A copy with fields of any part replaced by name (``scenario`` takes the scenario's name)."""
+        parts: dict[str, dict[str, Any]] = {}
+        for name, value in fields_by_name.items():
+            if name in SECTIONS and is_dataclass(value):
+                parts.setdefault("_whole", {})[name] = value
+                continue
+            section = "scenario" if name == "scenario" else _SECTION_OF.get(name)
+            if section is None:
+                raise TypeError(f"a trial has no setting {name!r}")
+            parts.setdefault(section, {})["name" if name == "scenario" else name] = value
+        whole = parts.pop("_whole", {})
+        new = replace(self, **whole) if whole else self
+        return replace(new, **{s: replace(getattr(new, s), **kw) for s, kw in parts.items()})
+
+    def __getattr__(self, name: str) -> Any:
+        section = _SECTION_OF.get(name)
+        if section is None:
+            raise AttributeError(name)
+        return getattr(object.__getattribute__(self, section), name)
+
+    @property
+    def start(self) -> Array:
+        return self.scenario.start
+
+    def to_toml(self) -> str:
+        """The whole configuration as TOML (SI units), one table per part."""
+        lines = ["# hvslab trial configuration (SI units: m, rad, s)"]
+        for section in SECTIONS:
+            _toml_table(lines, section, getattr(self, section))
+        return "\n".join(lines) + "\n"
+
+    @classmethod
+    def from_toml(cls, text: str) -> TrialConfig:
+        """The configuration :meth:`to_toml` wrote; missing keys keep their defaults, unknown
+        keys and wrong types are refused (ValueError, one line)."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"not a TOML file: {exc}") from None
+        unknown = set(data) - set(SECTIONS)
+        if unknown:
+            raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; expected {', '.join(SECTIONS)}")
+        return cls(**{s: _from_table(SECTIONS[s], data.get(s, {}), s) for s in SECTIONS})
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_toml(), encoding="utf-8")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrialConfig:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"cannot read {path}: {exc}") from None
+        return cls.from_toml(text)
+
+
+_SECTION_OF = {f.name: s for s, k in SECTIONS.items() for f in fields(k) if not (s == "scenario" and f.name == "name")}
+"""Which part each field name belongs to (``name`` is reached as ``scenario``)."""
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_table(lines: list[str], name: str, obj: Any) -> None:
+    lines.append(f"\n[{name}]")
+    nested = []
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if is_dataclass(v):
+            nested.append((f"{name}.{f.name}", v))
+        elif v is not None:
+            lines.append(f"{f.name} = {_toml_value(v)}")
+    for sub, v in nested:
+        _toml_table(lines, sub, v)
+
+
+def _from_table(kind: type, table: Any, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ValueError(f"[{where}] must be a table")
+    known = {f.name: f for f in fields(kind)}
+    unknown = set(table) - set(known)
+    if unknown:
+        raise ValueError(f"[{where}] has unknown key(s) {', '.join(sorted(unknown))}")
+    values = {}
+    for name, value in table.items():
+        default = getattr(kind(), name)
+        if is_dataclass(default):
+            values[name] = _from_table(type(default), value, f"{where}.{name}")
+            continue
+        values[name] = _checked(value, default, f"{where}.{name}")
+    try:
+        return kind(**values)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"[{where}] {exc}") from None
+
+
+def _checked(value: Any, default: Any, where: str) -> Any:
+    """``value`` as the type of ``default`` (tuples from arrays, floats from ints)."""
+    if isinstance(default, bool) or isinstance(value, bool):
+        if not isinstance(value, bool) or not isinstance(default, bool):
+            raise ValueError(f"{where} must be {type(default).__name__}, not {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, list):
+            raise ValueError(f"{where} must be an array")
+        return tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    if isinstance(default, float) or default is None:
+        if not isinstance(value, (int, float)):
+            raise ValueError(f"{where} must be a number, not {value!r}")
+        return float(value)
+    if not isinstance(value, type(default)):
+        raise ValueError(f"{where} must be {type(default).__name__}, not {value!r}")
+    return value

@@ -54,6 +54,8 @@ class StopRule:
     where clipped pixels are left out. Above it the law has settled on a biased point and the
     trial stops as stalled: with light compensation off, a light step to 0.95 left 13.9x with
     rx 0.33 deg off, and one to 0.99 left 1.49x with rx 0.058 deg off."""
+    max_iterations: int = 400
+    """Iterations after which an unconverged trial stops."""
     refine_iterations: int = 24
     """Once the tests above first pass, keep servoing this many iterations at ``refine_gain``
     before declaring convergence (0 = stop at once)."""
@@ -70,6 +72,8 @@ class StopRule:
     :data:`UNREFINED_DITHER_PX` (see :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError("max iterations must be >= 1")
         if self.refine_iterations < 0 or not (0 < self.refine_gain <= 1):
             raise ValueError("refine_iterations must be >= 0 and refine_gain in (0, 1]")
         if not (math.isfinite(self.dither_px) and 0 < self.dither_px <= 0.2):

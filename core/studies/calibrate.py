@@ -441,7 +441,7 @@ def write_simulated_zstack(directory: str | Path, z_from_m: float, z_to_m: float
     from core.servo.config import TrialConfig
     from core.trial import build_microscope
 
-    microscope = build_microscope(TrialConfig(width_px=width_px, height_px=height_px,
+    microscope = build_microscope(TrialConfig.build(width_px=width_px, height_px=height_px,
                                               defocus_px_per_m=m_px_per_m, noise=noise, seed=seed))
     microscope.focus_at(np.zeros(6))
     folder = Path(directory)

@@ -404,7 +404,7 @@ def command_line(out: Path, seed: int, quick: bool) -> str:
 
 def _config_params(c: TrialConfig) -> dict:
     g = asdict(c.gains)
-    return {"method": c.method, "scenario": c.scenario,
+    return {"method": c.method, "scenario": c.scenario.name,
             "start_offset_um_deg": [round(float(v), 6) for v in np.asarray(c.start_offset) / np.r_[[UM] * 3, [DEG] * 3]],
             "light_steps": [list(s) for s in c.light_steps], "max_iterations": c.max_iterations, "seed": c.seed,
             "noise": c.noise, "image_px": [c.width_px, c.height_px], "interaction": c.interaction,
@@ -592,7 +592,7 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
     try:
         bar.set_postfix_str("Fig. 3 z sweep")
         z_from, z_to, step = (v * 1e-3 for v in Z_SWEEP_MM)
-        z_m, G = z_sweep(build_microscope(TrialConfig(seed=seed), die), z_from, z_to, step)
+        z_m, G = z_sweep(build_microscope(TrialConfig.build(seed=seed), die), z_from, z_to, step)
         bar.update()
         trials: dict[str, TrialResult] = {}
         for run in runs:

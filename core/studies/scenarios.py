@@ -6,7 +6,7 @@ paper's (Sec. IV-B, IV-C, IV-D).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,8 +45,7 @@ def scenario_config(name: str, **overrides) -> TrialConfig:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
     s = SCENARIOS[name]
-    base = TrialConfig(start_offset=s.start_offset, light_steps=s.light_steps, scenario=name)
-    return replace(base, **overrides)
+    return TrialConfig.build(start_offset=s.start_offset, light_steps=s.light_steps, scenario=name).updated(**overrides)
 
 
 def offsets_from_um_deg(values) -> tuple[float, ...]:

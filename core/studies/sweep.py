@@ -185,7 +185,7 @@ def make_specs(n: int, boxes: Iterable[Box] | None = None, methods: Iterable[str
         for j in range(int(n)):
             offset, trial_seed = draw_start(box, seed, j)
             for method in methods:
-                cfg = TrialConfig(desired=desired, start_offset=offset, method=method, noise=noise, seed=trial_seed,
+                cfg = TrialConfig.build(desired=desired, start_offset=offset, method=method, noise=noise, seed=trial_seed,
                                   max_iterations=max_iterations, width_px=width_px, height_px=height_px,
                                   scenario=f"sweep-{box.name}", **config_overrides)
                 specs.append(TrialSpec(f"{box.name}-{j:05d}-{method}", box.name, j, cfg, die))

@@ -22,7 +22,7 @@ def _rows(path) -> list[list[str]]:
 
 
 def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
-    cfg = TrialConfig(**SMALL)
+    cfg = TrialConfig.build(**SMALL)
     runner = ServoRunner(cfg)
     journal = TrialJournal(tmp_path, "t", cfg, trial_id=3)
     for k, rec in enumerate(runner.run()):
@@ -32,7 +32,8 @@ def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
         np.testing.assert_allclose(np.array(rows[-1], float), rec.row(), rtol=1e-15)
     meta = json.loads(journal.meta_path.read_text())
     assert meta["status"] == "running" and meta["trial_id"] == 3 and "summary" not in meta
-    assert meta["config"]["start_offset"] == list(cfg.start_offset) and meta["config"]["gains"]["lam"] == cfg.gains.lam
+    assert meta["config"]["scenario"]["start_offset"] == list(cfg.start_offset)
+    assert meta["config"]["law"]["gains"]["lam"] == cfg.gains.lam
     journal.note(5, "noise", 0.5)
     assert json.loads(journal.meta_path.read_text())["changes"] == [{"before_iteration": 5, "noise": 0.5}]
     journal.close("stopped", runner.summary())
@@ -44,7 +45,7 @@ def test_every_iteration_is_on_disk_before_the_journal_is_closed(tmp_path):
 
 
 def test_saved_records_read_back_as_they_were(tmp_path):
-    cfg = TrialConfig(**SMALL)
+    cfg = TrialConfig.build(**SMALL)
     runner = ServoRunner(cfg)
     journal = TrialJournal(tmp_path, "t", cfg)
     for rec in runner.run():
@@ -63,7 +64,7 @@ def test_saved_records_read_back_as_they_were(tmp_path):
 
 
 def test_an_earlier_trial_is_never_overwritten(tmp_path):
-    cfg = TrialConfig(**SMALL)
+    cfg = TrialConfig.build(**SMALL)
     first = TrialJournal(tmp_path, "t", cfg)
     second = TrialJournal(tmp_path / "new", "t", cfg)  # the folder is made
     third = TrialJournal(tmp_path, "t", cfg)
@@ -77,4 +78,4 @@ def test_an_unwritable_folder_fails_loudly(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(OSError):
-        TrialJournal(blocker, "t", TrialConfig(**SMALL))
+        TrialJournal(blocker, "t", TrialConfig.build(**SMALL))

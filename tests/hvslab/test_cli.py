@@ -260,5 +260,5 @@ def test_trial_switches_map_onto_the_trial_config():
 
     args = build_parser().parse_args(["trial", "--scenario", "paper-compare", "--focus-wobble", "--no-light-compensation"])
     cfg = trial_config(args)
-    assert cfg.focus_wobble and not cfg.light_compensation and cfg.scenario == "paper-compare"
+    assert cfg.focus_wobble and not cfg.light_compensation and cfg.scenario.name == "paper-compare"
     assert not trial_config(build_parser().parse_args(["trial"])).focus_wobble

@@ -59,7 +59,7 @@ def _set_method(m: LabModel, cmd: c.SetMethod) -> None:
     if cmd.method not in c.METHODS:
         raise ValueError(f"method must be one of {', '.join(c.METHODS)}, not {cmd.method!r}")
     if cmd.method != m.config.method:
-        m.reset(replace(m.config, method=cmd.method))
+        m.reset(m.config.updated(method=cmd.method))
 
 
 def _set_gains(m: LabModel, cmd: c.SetGains) -> None:
@@ -68,14 +68,14 @@ def _set_gains(m: LabModel, cmd: c.SetGains) -> None:
     gains = replace(r.gains, **changes)  # Gains validates
     if gains != r.gains:
         r.set_gains(gains)
-        m.config = replace(m.config, gains=gains)
+        m.config = m.config.updated(gains=gains)
         m.note("gains", {"lam": gains.lam, "lam_z": gains.lam_z, "mu": gains.mu})
 
 
 def _set_noise(m: LabModel, cmd: c.SetNoise) -> None:
     scale = c.noise_scale(cmd.scale)
     m.runner.set_noise(scale)
-    m.config = replace(m.config, noise=scale)
+    m.config = m.config.updated(noise=scale)
     m.note("noise", scale)
 
 
@@ -83,7 +83,7 @@ def _set_light_compensation(m: LabModel, cmd: c.SetLightCompensation) -> None:
     if not isinstance(cmd.enabled, bool):
         raise ValueError(f"light compensation must be on or off (True or False), not {cmd.enabled!r}")
     if cmd.enabled != m.config.light_compensation:
-        m.reset(replace(m.config, light_compensation=cmd.enabled))
+        m.reset(m.config.updated(light_compensation=cmd.enabled))
 
 
 # -- where the trial starts and where it goes -------------------------------------------------
@@ -91,7 +91,7 @@ def _choose_preset(m: LabModel, cmd: c.ChoosePreset) -> None:
     if cmd.name not in SCENARIOS:
         raise ValueError(f"unknown preset {cmd.name!r}; choose one of {', '.join(SCENARIOS)}")
     s = SCENARIOS[cmd.name]
-    m.reset(replace(m.config, start_offset=s.start_offset, scenario=s.name))
+    m.reset(m.config.updated(start_offset=s.start_offset, scenario=s.name))
     m.lighting.schedule = tuple(s.light_steps)
 
 
@@ -115,7 +115,7 @@ def _set_desired_pose(m: LabModel, cmd: c.SetDesiredPose) -> None:
 def _set_light(m: LabModel, cmd: c.SetLight) -> None:
     level = c.light_level(cmd.level)
     m.lighting.set(level, by_lab=False)
-    m.config = replace(m.config, light_level=level)
+    m.config = m.config.updated(light_level=level)
 
 
 def _light_step_now(m: LabModel, cmd: c.LightStepNow) -> None:

@@ -43,7 +43,7 @@ class TrialRecorder:
             return
         try:
             if self._journal is None:
-                stem = f"trial-{time.strftime('%Y%m%dT%H%M%S')}-{trial_id:03d}-{config.scenario}-{config.method}"
+                stem = f"trial-{time.strftime('%Y%m%dT%H%M%S')}-{trial_id:03d}-{config.scenario.name}-{config.method}"
                 self._journal = TrialJournal(self.folder, stem, config, trial_id=trial_id, light_steps=light_steps)
             self._journal.append(rec)
         except OSError as exc:

@@ -66,10 +66,10 @@ def retarget(m: LabModel, requested: NDArray, origin: str) -> None:
         if origin == "clamp":  # the widgets asked for more: show them where the target is
             m.target_moved(origin)
         return
-    config = replace(m.config, desired=tuple(float(v) for v in pose))
+    config = m.config.updated(desired=tuple(float(v) for v in pose))
     if r.done:  # a new trial from where the stage is now
         here = r.stage.pose()
-        m.reset(replace(config, start_offset=tuple(float(v) for v in here - pose)))
+        m.reset(config.updated(start_offset=tuple(float(v) for v in here - pose)))
         m.config = config
         m.notices.post("New target", "a new trial from the current pose is ready: press Start")
     elif r.iteration == 0:
@@ -92,6 +92,6 @@ def random_start(m: LabModel) -> None:
     for _ in range(m.start_box.attempts):
         offset = m.rng.uniform(-half, half)
         if acceptable(m.runner, desired + offset, "start")[0]:
-            m.reset(replace(m.config, start_offset=tuple(float(v) for v in offset), scenario="random"))
+            m.reset(m.config.updated(start_offset=tuple(float(v) for v in offset), scenario="random"))
             return
     raise ValueError("no random start within reach of this target; move the target towards home")

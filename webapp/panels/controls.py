@@ -57,7 +57,7 @@ class TrialControls:
             widgets.choice(self.method, c.METHODS, c.SetMethod)
             names = tuple(SCENARIOS)
             self.preset = gui.add_dropdown("Start preset", names,
-                                           initial_value=cfg.scenario if cfg.scenario in names else names[0],
+                                           initial_value=cfg.scenario.name if cfg.scenario.name in names else names[0],
                                            hint="; ".join(f"{s.name}: {s.description}" for s in SCENARIOS.values()))
             widgets.choice(self.preset, names, c.ChoosePreset)
             self.random_start = gui.add_button("Random start", icon=viser.Icon.DICE_5)

@@ -32,7 +32,7 @@ class Downloads:
 
     def _send_csv(self, event) -> None:
         snap = self._lab.snapshot()
-        name = f"hvslab-trial{snap.trial_id}-{snap.config.scenario}-{snap.config.method}.csv"
+        name = f"hvslab-trial{snap.trial_id}-{snap.config.scenario.name}-{snap.config.method}.csv"
         self._send(event, name, records_csv(snap.records).encode())
 
     def _send_png(self, event) -> None:

@@ -45,7 +45,7 @@ def status_text(snap: LabSnapshot) -> str:
     lines = [f"<strong>Iteration {snap.iteration}</strong> · {_state(snap)} · {snap.loop_rate_hz:.1f} it/s "
              f"(cap {speed})",
              _progress(snap),
-             f"{escape(snap.config.scenario)} · {snap.config.method} · light {snap.light_level:.2f}"
+             f"{escape(snap.config.scenario.name)} · {snap.config.method} · light {snap.light_level:.2f}"
              f"{'' if snap.config.light_compensation else ' (raw errors)'} · noise {snap.noise:g}"]
     if snap.records:
         lines += _last_iteration(snap)

@@ -19,7 +19,7 @@ CENTRE = np.array([[SMALL_W / 2, SMALL_H / 2]])
 @pytest.fixture(scope="module")
 def textured():
     """Noise-free 320x240 microscope over the default procedural die."""
-    return build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H))
+    return build_microscope(TrialConfig.build(noise=0.0, width_px=SMALL_W, height_px=SMALL_H))
 
 
 def _pose(x=0.0, y=0.0, z=0.0, rx=0.0, ry=0.0, rz=0.0):
@@ -47,7 +47,7 @@ def test_render_is_deterministic_for_a_seed(flat_die):
 
 def test_render_frames_are_the_frames_render_gives():
     """n frames at one pose: the same images, noise draws and order as n render() calls."""
-    m = build_microscope(TrialConfig(noise=1.0, width_px=SMALL_W, height_px=SMALL_H, seed=5))
+    m = build_microscope(TrialConfig.build(noise=1.0, width_px=SMALL_W, height_px=SMALL_H, seed=5))
     q = _pose(z=30e-6, ry=np.deg2rad(2.0))
     frames = m.render_frames(q, 3)
     m.reseed(5)
@@ -157,7 +157,7 @@ def test_a_blurred_frame_sees_the_scene_beyond_its_edge(textured, z_um):
     from core.servo.config import TrialConfig
     from core.trial import build_microscope
 
-    big = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W + 100, height_px=SMALL_H + 100))
+    big = build_microscope(TrialConfig.build(noise=0.0, width_px=SMALL_W + 100, height_px=SMALL_H + 100))
     q = _pose(z=z_um * 1e-6, rz=0.01)
     view = textured.defocused_albedo(textured.die_in_camera(q))
     centre = big.defocused_albedo(big.die_in_camera(q))[50:-50, 50:-50]
@@ -189,7 +189,7 @@ def test_a_blur_past_the_coarsest_mip_level_keeps_its_grid():
     from core.servo.config import TrialConfig
     from core.trial import build_microscope
 
-    m = build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, defocus_px_per_m=1.2e6))
+    m = build_microscope(TrialConfig.build(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, defocus_px_per_m=1.2e6))
     img = m.defocused_albedo(m.die_in_camera(_pose(z=2.5e-3)))
     assert img.shape == (SMALL_H, SMALL_W) and np.all(np.isfinite(img))
     assert np.ptp(img) < 0.01
@@ -245,7 +245,7 @@ def test_a_tilted_die_near_focus_is_blurred_per_pixel(textured):
 @pytest.fixture(scope="module")
 def exact_small_blur():
     """As ``textured``, blurring every pixel by its own variance below 0.7 px."""
-    return build_microscope(TrialConfig(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, focus_wobble=True))
+    return build_microscope(TrialConfig.build(noise=0.0, width_px=SMALL_W, height_px=SMALL_H, focus_wobble=True))
 
 
 def _three_tap_per_pixel(m, q):

@@ -55,7 +55,7 @@ def smooth_random() -> np.ndarray:
 @pytest.fixture(scope="module")
 def microscope():
     """Noise-free 320x240 microscope over the default procedural die."""
-    return build_microscope(TrialConfig(noise=0.0, width_px=W, height_px=H))
+    return build_microscope(TrialConfig.build(noise=0.0, width_px=W, height_px=H))
 
 
 # ----------------------------------------------------------------------------------------

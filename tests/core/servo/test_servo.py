@@ -49,7 +49,7 @@ def compare_trial():
 
 @pytest.fixture
 def small_runner():
-    return ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=50, **SMALL))
+    return ServoRunner(TrialConfig.build(start_offset=NEAR, max_iterations=50, **SMALL))
 
 
 # ----------------------------------------------------------------------------------------
@@ -149,7 +149,7 @@ def test_a_drift_out_of_focus_is_a_divergence_with_its_reason():
 # ----------------------------------------------------------------------------------------
 
 def test_runner_is_steppable():
-    runner = ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=3, **SMALL))
+    runner = ServoRunner(TrialConfig.build(start_offset=NEAR, max_iterations=3, **SMALL))
     assert not runner.done and runner.records == [] and runner.error_image() is None
     assert runner.residual_ratio is None
     poses = []
@@ -167,7 +167,7 @@ def test_runner_is_steppable():
 @pytest.mark.parametrize("z_um, out_of_focus", [(5.0, False), (2000.0, True)])
 def test_iteration_limit_says_what_was_missing(z_um, out_of_focus):
     offset = (20e-6, -10e-6, z_um * 1e-6, 0.0, 0.0, 0.01)
-    runner = ServoRunner(TrialConfig(start_offset=offset, max_iterations=12, method="intensity", **SMALL))
+    runner = ServoRunner(TrialConfig.build(start_offset=offset, max_iterations=12, method="intensity", **SMALL))
     list(runner.run())
     reason = runner.stop_reason
     assert reason.startswith("max iterations (12) reached without convergence: not settled on ")
@@ -192,7 +192,7 @@ def test_set_light_is_seen_in_the_records(small_runner):
 
 
 def test_light_steps_apply_at_their_iteration():
-    runner = ServoRunner(TrialConfig(start_offset=NEAR, max_iterations=4, light_steps=((2, 0.7),), **SMALL))
+    runner = ServoRunner(TrialConfig.build(start_offset=NEAR, max_iterations=4, light_steps=((2, 0.7),), **SMALL))
     levels = [rec.light_level for rec in runner.run()]
     assert levels == [1.0, 1.0, 0.7, 0.7]
 
@@ -238,7 +238,7 @@ def test_a_far_start_near_the_die_corner_keeps_rz():
 def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
     """m = 9 px/mm, d = 0.3 m, seed 1: with a noise-only stop threshold the x, y, rz means,
     scattered by the focus dither, stayed just above it and the trial ran to the limit."""
-    cfg = replace(scenario_config("paper-6dof", seed=1, defocus_px_per_m=9e3, projection_distance_m=0.3),
+    cfg = scenario_config("paper-6dof", seed=1, defocus_px_per_m=9e3, projection_distance_m=0.3).updated(
                   max_iterations=200)
     _assert_within_paper_ivb(_converged_run(cfg).summary()["final_error"])
 
@@ -249,7 +249,7 @@ def test_a_convergence_with_held_axes_says_which(m_px_per_m):
     wobble): the held axes count as done, and the reason names them. (At 10 px/mm the biased
     mean of the held rx estimate kept the trial hovering until iteration 177, seed 0, and seed
     1 to the iteration limit.)"""
-    cfg = replace(scenario_config("paper-6dof", defocus_px_per_m=m_px_per_m, projection_distance_m=0.6),
+    cfg = scenario_config("paper-6dof", defocus_px_per_m=m_px_per_m, projection_distance_m=0.6).updated(
                   max_iterations=150)
     runner = _converged_run(cfg)
     assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
@@ -257,7 +257,7 @@ def test_a_convergence_with_held_axes_says_which(m_px_per_m):
 
 
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
-    runner = ServoRunner(TrialConfig(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
+    runner = ServoRunner(TrialConfig.build(desired=(3e-3, 1e-3, 0.0, 0.0, 0.0, 0.0), max_iterations=1, **SMALL))
     q0 = runner.desired_pose
     depth0 = runner.microscope.view_centre_depth(q0)
     assert runner.loop.focus_height(q0) == pytest.approx(q0[2], abs=1e-12)
@@ -306,7 +306,7 @@ def test_set_desired_teaches_a_new_pose_and_comes_back(small_runner):
 
 def test_unreachable_start_is_refused():
     with pytest.raises(UnreachablePose):
-        ServoRunner(TrialConfig(start_offset=(0.0, 0.0, 3.5e-3, 0.0, 0.0, 0.0), **SMALL))
+        ServoRunner(TrialConfig.build(start_offset=(0.0, 0.0, 3.5e-3, 0.0, 0.0, 0.0), **SMALL))
 
 
 def test_unusable_poses_are_refused_and_leave_the_trial_intact(small_runner):
@@ -320,10 +320,10 @@ def test_unusable_poses_are_refused_and_leave_the_trial_intact(small_runner):
     # without the defocus term in L_I a law takes tilts up to 1.5 px only (ry 3°: 1.7 px)
     tilted = np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(3.0), 0.0])
     assert r.pose_problem(tilted) == ""
-    for other in (replace(r.config, method="intensity"), replace(r.config, defocus_aware=False)):
+    for other in (r.config.updated(method="intensity"), r.config.updated(defocus_aware=False)):
         assert "at most 1.5 px" in pose_problem(r.stage, r.loop.calibration, other.law, tilted)
     with pytest.raises(UnreachablePose, match="field of view"):
-        r.reset(replace(r.config, start_offset=(0.0, 2.0e-3, 0.0, 0.0, 0.0, 0.0)))
+        r.reset(r.config.updated(start_offset=(0.0, 2.0e-3, 0.0, 0.0, 0.0, 0.0)))
     assert r.config == before[0] and np.array_equal(r.stage.pose(), before[1])
     assert np.array_equal(r.desired_pose, before[2])
     # the limit is in px of blur: a deeper depth of field accepts the same tilt
@@ -381,7 +381,7 @@ def test_scale_slope_of_G_matches_a_finite_difference_of_noiseless_renders():
     teaching from noisy frames 12.8 µm above and below focus, against a 1 µm central
     difference of G over noiseless, unquantised renders. G is light-compensated, as the fit
     takes it: the scale also moves the view's mean grey, so s is about -1.4/Z, not -2/Z."""
-    runner = ServoRunner(TrialConfig(seed=0))
+    runner = ServoRunner(TrialConfig.build(seed=0))
     m = runner.microscope
     q = np.asarray(runner.desired_pose, float)
     grey = m._electrons_per_albedo() * m.config.sensor.grey_per_e
@@ -397,7 +397,7 @@ def test_coarse_registration_drives_a_shift_the_blurred_law_misreads():
     """From (0, -940, 1440) µm (a pure translation, 188 px of y shift under ~80 px of blur) the
     law's linear estimate of y was 21 µm and it drove x at 5 mm/s until the die left the view.
     The coarse registration drives y instead, hands over, and the trial converges."""
-    runner = ServoRunner(TrialConfig(start_offset=(0.0, -940e-6, 1440e-6, 0.0, 0.0, 0.0), max_iterations=150))
+    runner = ServoRunner(TrialConfig.build(start_offset=(0.0, -940e-6, 1440e-6, 0.0, 0.0, 0.0), max_iterations=150))
     first = runner.step()
     assert abs(first.v[1]) > 4e-3 and abs(first.v[0]) < 1e-3  # y near the 5 mm/s limit; x was driven at it
     assert runner.xy_source == "coarse registration"
@@ -446,7 +446,7 @@ def test_no_z_response_where_the_stage_cannot_step_about_the_target(small_runner
 ], ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
 def test_trial_config_validation(kwargs):
     with pytest.raises(ValueError):
-        TrialConfig(**kwargs)
+        TrialConfig.build(**kwargs)
 
 
 @pytest.mark.parametrize("kwargs", [dict(refine_iterations=-1), dict(refine_gain=0.0), dict(refine_gain=1.5),
@@ -473,12 +473,12 @@ def test_the_wide_focus_dither_needs_the_refinement_phase():
     assert StopRule(refine_iterations=0, dither_px=0.01).focus_dither_px == 0.01
     cfg = scenario_config("paper-compare", max_iterations=1)
     assert ServoRunner(cfg).loop.peak.dither_m == pytest.approx(3.2e-6)
-    unrefined = replace(cfg, stop=replace(cfg.stop, refine_iterations=0))
+    unrefined = cfg.updated(stop=replace(cfg.stop, refine_iterations=0))
     assert ServoRunner(unrefined).loop.peak.dither_m == pytest.approx(0.4e-6)
 
 
 def test_trial_config_start_is_desired_plus_offset():
-    cfg = TrialConfig(desired=(1e-3, 0, 0, 0, 0, 0), start_offset=(1e-6, 2e-6, 3e-6, 0, 0, 0.01))
+    cfg = TrialConfig.build(desired=(1e-3, 0, 0, 0, 0, 0), start_offset=(1e-6, 2e-6, 3e-6, 0, 0, 0.01))
     np.testing.assert_allclose(cfg.start, [1.001e-3, 2e-6, 3e-6, 0, 0, 0.01])
     assert scenario_config("paper-light").light_steps == ((8, 1.5),)
     with pytest.raises(ValueError):
@@ -538,7 +538,7 @@ def test_hybrid_converges_with_a_far_perspective_centre():
 
 def test_a_new_projection_distance_gives_a_new_microscope_on_the_same_die(small_runner):
     die = small_runner.microscope.die
-    small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
+    small_runner.reset(small_runner.config.updated(projection_distance_m=0.3))
     m = small_runner.microscope
     assert m.die is die and m.config.optics.projection_distance_m == 0.3
     assert m.focus_depth_m == pytest.approx(0.3) and small_runner.loop.calibration.intrinsics.depth_m == pytest.approx(0.3)
@@ -570,11 +570,11 @@ def test_the_tilt_tolerance_keeps_the_depth_spread_to_a_quarter_of_the_dither(sm
     theta = small_runner.loop.drive.tilt_tolerance_rad
     assert theta * h == pytest.approx(0.25 * small_runner.loop.peak.dither_m)
     assert theta == pytest.approx(0.057 * math.pi / 180, rel=0.01)
-    small_runner.reset(replace(small_runner.config, defocus_px_per_m=10e3))
+    small_runner.reset(small_runner.config.updated(defocus_px_per_m=10e3))
     assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(theta)
-    small_runner.reset(replace(small_runner.config, projection_distance_m=0.3))
+    small_runner.reset(small_runner.config.updated(projection_distance_m=0.3))
     assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(3 * theta)
-    unrefined = replace(small_runner.config, defocus_px_per_m=40e3, projection_distance_m=0.1,
+    unrefined = small_runner.config.updated(defocus_px_per_m=40e3, projection_distance_m=0.1,
                         stop=replace(small_runner.config.stop, refine_iterations=0))
     small_runner.reset(unrefined)  # the narrow dither, 0.4 µm, would give 0.0072°: below the floor
     assert small_runner.loop.drive.tilt_tolerance_rad == pytest.approx(0.01 * math.pi / 180)
@@ -605,7 +605,7 @@ def test_refinement_phase_lowers_the_gain_and_averages_the_noise():
         assert runner.iteration - runner.refining_since >= cfg.stop.refine_iterations
         assert runner.loop.law.gains.lam == pytest.approx(cfg.gains.lam * cfg.stop.refine_gain)
         refined.append((tilt, z))
-        tilt0, z0, runner0 = _final_tilt_and_z(replace(cfg, stop=replace(cfg.stop, refine_iterations=0)))
+        tilt0, z0, runner0 = _final_tilt_and_z(cfg.updated(stop=replace(cfg.stop, refine_iterations=0)))
         assert runner0.refining_since is None and runner0.loop.law.gains.lam == cfg.gains.lam
         assert runner0.iteration < runner.iteration
         unrefined.append((tilt0, z0))
@@ -642,7 +642,7 @@ def test_noiseless_images_converge_instead_of_tripping_the_divergence_test():
     """With the sensor noise off, e_I^2 falls to the quantisation's ~0.2 grey^2 and the focus
     dither alone triples it; the divergence test's floor (1 grey^2) must not call that diverging,
     and steps below the stage resolution must accumulate so the last µrad of rz is servoed."""
-    runner = ServoRunner(TrialConfig(start_offset=NEAR, noise=0.0, max_iterations=150))
+    runner = ServoRunner(TrialConfig.build(start_offset=NEAR, noise=0.0, max_iterations=150))
     list(runner.run())
     assert runner.converged, runner.stop_reason
     floorless = ServoRunner(scenario_config("paper-compare", noise=0.0, max_iterations=80,
@@ -688,7 +688,7 @@ def test_a_biased_fixed_point_is_not_called_converged(compensated):
 @pytest.fixture(scope="module")
 def far_runner():
     """A runner at a 0.6 m perspective centre, where the image scale barely shows a tilt."""
-    return ServoRunner(TrialConfig(projection_distance_m=0.6, seed=3, focus_wobble=True))
+    return ServoRunner(TrialConfig.build(projection_distance_m=0.6, seed=3, focus_wobble=True))
 
 
 @pytest.mark.parametrize("dz_um, rx_deg", [(3.2, 0.02), (-3.2, 0.02), (3.2, -0.05), (-3.2, -0.05)])

@@ -165,15 +165,15 @@ def test_claims_in_the_report_agree_with_the_checks_here(run):
 def test_same_seed_same_numbers():
     die = procedural_die()
     run = R.plan(seed=3, quick=True)[0]
-    run = dataclasses.replace(run, config=dataclasses.replace(run.config, max_iterations=6))
+    run = dataclasses.replace(run, config=run.config.updated(max_iterations=6))
     keep = [i for i, f in enumerate(IterationRecord.FIELDS) if not f.endswith("_ms")]  # without the timings
     strip = lambda t: [[r.row()[i] for i in keep] for r in t.records]  # noqa: E731
     a, b = R.run_trial(run, die), R.run_trial(run, die)
     assert strip(a) == strip(b)
     assert all(np.array_equal(a.error_images[k], b.error_images[k]) for k in a.error_images)
-    other = R.run_trial(dataclasses.replace(run, config=dataclasses.replace(run.config, seed=4)), die)
+    other = R.run_trial(dataclasses.replace(run, config=run.config.updated(seed=4)), die)
     assert strip(other) != strip(a), "the seed does not reach the sensor noise"
-    m1, m2 = (build_microscope(TrialConfig(seed=3), die) for _ in range(2))
+    m1, m2 = (build_microscope(TrialConfig.build(seed=3), die) for _ in range(2))
     assert np.array_equal(z_sweep(m1, step_m=400e-6)[1], z_sweep(m2, step_m=400e-6)[1])
 
 

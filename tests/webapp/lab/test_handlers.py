@@ -16,7 +16,7 @@ def test_preset_method_gains_noise(fresh):
     lab = fresh
     lab.post(ChoosePreset("paper-light"))
     s = lab.sync()
-    assert s.config.scenario == "paper-light" and s.light_schedule == SCENARIOS["paper-light"].light_steps
+    assert s.config.scenario.name == "paper-light" and s.light_schedule == SCENARIOS["paper-light"].light_steps
     assert s.config.start_offset == SCENARIOS["paper-light"].start_offset and s.iteration == 0
     lab.post(SetMethod("intensity"))
     s = lab.sync()

@@ -67,7 +67,7 @@ def test_every_trial_is_saved_as_it_runs_and_ends_with_its_summary(tmp_path):
     first, second = sorted(tmp_path.glob("*.json"), key=lambda p: json.loads(p.read_text())["trial_id"])
     meta = json.loads(first.read_text())
     assert meta["status"] == "re-armed before it ended" and meta["summary"]["iterations"] == 3
-    assert meta["config"]["scenario"] == "paper-compare" and meta["iterations_saved"] == 3
+    assert meta["config"]["scenario"]["name"] == "paper-compare" and meta["iterations_saved"] == 3
     meta = json.loads(second.read_text())
     assert meta["status"] == "stopped" and meta["summary"]["stop_reason"] == s.stop_reason
     assert meta["iterations_saved"] == s.iteration == 6

@@ -80,7 +80,7 @@ def test_random_start_is_reachable_and_deterministic():
             lab.post(RandomStart())
             s = lab.sync()
             offsets.append(s.config.start_offset)
-            assert s.config.scenario == "random" and s.iteration == 0
+            assert s.config.scenario.name == "random" and s.iteration == 0
             half = np.array(lab.settings.random_start.half_widths)
             assert np.all(np.abs(s.config.start_offset) <= half)
     assert offsets[0] == offsets[1]

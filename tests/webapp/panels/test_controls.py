@@ -100,6 +100,6 @@ def test_schedule_a_light_step(app, gui, panels):
 def test_presets_and_random_start(app, gui, panels):
     p = panels
     s = gui.set(p.preset, "paper-6dof")
-    assert s.config.scenario == "paper-6dof" and s.iteration == 0
+    assert s.config.scenario.name == "paper-6dof" and s.iteration == 0
     s = gui.click(p.random_start)
-    assert s.config.scenario == "random"
+    assert s.config.scenario.name == "random"

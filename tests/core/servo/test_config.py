@@ -1,0 +1,96 @@
+"""core.servo.config: a trial's configuration in four parts, and its TOML file."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.servo.config import LawConfig, MicroscopeSettings, Scenario, TrialConfig
+from core.servo.laws import LAWS, Gains
+from core.servo.stop import StopRule
+from core.studies.scenarios import SCENARIOS, scenario_config
+
+finite = st.floats(-5e-3, 5e-3, allow_nan=False)
+pose = st.tuples(*[finite] * 6)
+
+
+def test_fields_are_routed_to_their_part_by_name():
+    cfg = TrialConfig.build(noise=0.5, method="intensity", max_iterations=7, seed=3, scenario="x", gains=Gains(lam=25.0))
+    assert cfg.microscope.noise == 0.5 and cfg.law.method == "intensity" and cfg.stop.max_iterations == 7
+    assert cfg.scenario.seed == 3 and cfg.scenario.name == "x" and cfg.noise == 0.5 and cfg.max_iterations == 7
+    assert cfg.law.gains.lam == 25.0
+    with pytest.raises(TypeError, match="no setting 'nois'"):
+        cfg.updated(nois=1.0)
+    assert cfg.updated(stop=StopRule(window=4)).stop.window == 4
+
+
+def test_each_part_checks_its_own_fields():
+    with pytest.raises(ValueError, match="method"):
+        LawConfig(method="newton")
+    with pytest.raises(ValueError, match="noise"):
+        MicroscopeSettings(noise=-1.0)
+    with pytest.raises(ValueError, match="6 finite"):
+        Scenario(desired=(0.0,) * 5)
+    with pytest.raises(ValueError, match="max iterations"):
+        StopRule(max_iterations=0)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(desired=pose, offset=pose, noise=st.floats(0, 3), method=st.sampled_from(sorted(LAWS)),
+       lam=st.floats(0, 25), steps=st.lists(st.tuples(st.integers(0, 500), st.floats(0.2, 2.0)), max_size=3),
+       distance=st.one_of(st.none(), st.floats(0.02, 10.0)), wobble=st.booleans())
+def test_a_configuration_survives_its_toml_file(desired, offset, noise, method, lam, steps, distance, wobble):
+    cfg = TrialConfig.build(desired=desired, start_offset=offset, noise=noise, method=method,
+                            gains=Gains(lam=lam), light_steps=tuple(steps), projection_distance_m=distance,
+                            focus_wobble=wobble, scenario="round trip")
+    assert TrialConfig.from_toml(cfg.to_toml()) == cfg
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_preset_survives_its_toml_file(name, tmp_path):
+    cfg = scenario_config(name)
+    path = tmp_path / f"{name}.toml"
+    cfg.save(path)
+    assert TrialConfig.load(path) == cfg
+
+
+def test_missing_keys_keep_their_defaults():
+    cfg = TrialConfig.from_toml("[microscope]\nnoise = 0\n[law.gains]\nlam = 10\n")
+    assert cfg.microscope.noise == 0.0 and cfg.law.gains.lam == 10.0 and cfg.law.gains.mu == Gains().mu
+    assert cfg.scenario == Scenario() and cfg.stop == StopRule()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[microscop]\nnoise = 0\n", "unknown section"),
+    ("[microscope]\nnoize = 0\n", "unknown key"),
+    ("[microscope]\nnoise = 'loud'\n", "must be a number"),
+    ("[law]\nfocus_wobble = 1\n", "must be bool"),
+    ("[law]\nmethod = 'newton'\n", "method"),
+    ("[scenario]\ndesired = [0, 0]\n", "6 finite"),
+    ("[stop]\nmax_iterations = 0\n", "max iterations"),
+    ("[microscope]\nnoise = inf\n", "noise"),
+    ("this is not toml", "not a TOML file"),
+    ("law = 3\n", "must be a table"),
+])
+def test_bad_files_are_refused_in_one_line(text, message):
+    with pytest.raises(ValueError, match=message) as info:
+        TrialConfig.from_toml(text)
+    assert "\n" not in str(info.value)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.text(max_size=200))
+def test_any_text_is_a_configuration_or_a_value_error(text):
+    try:
+        cfg = TrialConfig.from_toml(text)
+    except ValueError:
+        return
+    assert isinstance(cfg, TrialConfig) and math.isfinite(cfg.microscope.noise)
+
+
+def test_an_unreadable_file_is_a_value_error(tmp_path):
+    with pytest.raises(ValueError, match="cannot read"):
+        TrialConfig.load(tmp_path / "missing.toml")
