@@ -28,8 +28,9 @@ def gaussian_blurs(image: NDArray[np.float32], sigmas_px: list[float]) -> list[N
     return [_gaussian_blur(image, s, downsampled) for s in sigmas_px]
 
 
-def _gaussian_blur(image: NDArray[np.float32], sigma_px: float,
-                   downsampled: dict[int, NDArray[np.float32]]) -> NDArray[np.float32]:
+def _gaussian_blur(
+    image: NDArray[np.float32], sigma_px: float, downsampled: dict[int, NDArray[np.float32]]
+) -> NDArray[np.float32]:
     if sigma_px <= 1e-4:
         return image
     if sigma_px < 0.7:

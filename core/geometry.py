@@ -39,9 +39,13 @@ def rotation_from_angles(r: Array) -> Array:
     """Fixed-axis XYZ rotation ``Rz(rz) Ry(ry) Rx(rx)`` (radians), multiplied out."""
     cx, sx, cy, sy = math.cos(r[0]), math.sin(r[0]), math.cos(r[1]), math.sin(r[1])
     cz, sz = math.cos(r[2]), math.sin(r[2])
-    return np.array([[cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-                     [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-                     [-sy, cy * sx, cy * cx]])
+    return np.array(
+        [
+            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+            [-sy, cy * sx, cy * cx],
+        ]
+    )
 
 
 def angles_from_rotation(R: Array) -> Array:

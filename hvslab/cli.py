@@ -78,8 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("trial", help="run one servo trial")
     t.add_argument("--scenario", default="paper-6dof")
-    t.add_argument("--method", choices=tuple(LAWS), default="hybrid",
-                   help="the control law (default hybrid: the paper's eqs. 27-28)")
+    t.add_argument(
+        "--method",
+        choices=tuple(LAWS),
+        default="hybrid",
+        help="the control law (default hybrid: the paper's eqs. 27-28)",
+    )
     t.add_argument("--start", type=_vector, help="start offset from the desired pose: x,y,z µm, rx,ry,rz deg")
     t.add_argument("--desired", type=_vector, help="desired stage pose: x,y,z µm, rx,ry,rz deg")
     t.add_argument("--light-step", type=_light_step, action="append", help="ITER:LEVEL, repeatable")
@@ -91,17 +95,34 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mu", type=_nonneg, default=None, help="LM damping of eq. 5")
     t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
-    t.add_argument("--focus-wobble", action="store_true",
-                   help="hybrid: read the tilt from the blur of the focus dither (beyond the paper; ~2 ms an iteration)")
-    t.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=None, metavar="PX_PER_MM",
-                   help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field")
-    t.add_argument("--projection-distance", type=finite_number(0.0, strict=True), default=None, metavar="MM",
-                   help="the microscope's perspective centre above the focal plane in mm (default 100)")
+    t.add_argument(
+        "--focus-wobble",
+        action="store_true",
+        help="hybrid: read the tilt from the blur of the focus dither (beyond the paper; ~2 ms an iteration)",
+    )
+    t.add_argument(
+        "--defocus-gain",
+        type=finite_number(0.0, strict=True),
+        default=None,
+        metavar="PX_PER_MM",
+        help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field",
+    )
+    t.add_argument(
+        "--projection-distance",
+        type=finite_number(0.0, strict=True),
+        default=None,
+        metavar="MM",
+        help="the microscope's perspective centre above the focal plane in mm (default 100)",
+    )
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
-    t.add_argument("--plot", type=_plot_path, metavar="FILE",
-                   help="the trial as a Fig. 4-style figure (.png, .pdf, .svg): velocities, pose error, "
-                        "e_I and e_G, the die's trajectory")
+    t.add_argument(
+        "--plot",
+        type=_plot_path,
+        metavar="FILE",
+        help="the trial as a Fig. 4-style figure (.png, .pdf, .svg): velocities, pose error, "
+        "e_I and e_G, the die's trajectory",
+    )
 
     s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
     s.add_argument("--noise", type=_nonneg, default=1.0)
@@ -112,19 +133,31 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial")
     b.add_argument("--json", action="store_true")
     b.add_argument("--max-iter", type=_positive_int, default=150)
-    b.add_argument("--repeat", type=_positive_int, default=1,
-                   help="run the same seeded trial N times; each iteration keeps its fastest run")
-    b.add_argument("--one-core", action="store_true",
-                   help="run the loop's side work inline instead of on a worker thread (for comparison)")
+    b.add_argument(
+        "--repeat",
+        type=_positive_int,
+        default=1,
+        help="run the same seeded trial N times; each iteration keeps its fastest run",
+    )
+    b.add_argument(
+        "--one-core",
+        action="store_true",
+        help="run the loop's side work inline instead of on a worker thread (for comparison)",
+    )
 
     pl = sub.add_parser("plot", help="a Fig. 4-style figure of saved records (the web lab's or trial --out's CSV)")
     pl.add_argument("records", type=Path, help="a records CSV")
     pl.add_argument("--out", type=_plot_path, help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)")
 
     c = sub.add_parser("calibrate", help="m of eq. 15 and the focus from a z-stack (a folder of images or a video)")
-    c.add_argument("--zstack", type=Path, required=True, metavar="DIR_OR_VIDEO",
-                   help="images named by z (e.g. z_-0.120mm.png) or listed in zstack.csv (file,z_um); "
-                        "a video with NAME.csv beside it (frame,z_um)")
+    c.add_argument(
+        "--zstack",
+        type=Path,
+        required=True,
+        metavar="DIR_OR_VIDEO",
+        help="images named by z (e.g. z_-0.120mm.png) or listed in zstack.csv (file,z_um); "
+        "a video with NAME.csv beside it (frame,z_um)",
+    )
     c.add_argument("--plot", type=_plot_path, metavar="FILE", help="a Fig. 3-style figure of G against z")
     c.add_argument("--json", action="store_true", help="print the result as JSON")
     c.set_defaults(func=cmd_calibrate)
@@ -132,9 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("serve", help="start the web lab")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8080)
-    w.add_argument("--records", metavar="DIR", default="hvslab-records",
-                   help="save every trial's records there as it runs, one CSV + JSON per trial "
-                        "(default: ./hvslab-records)")
+    w.add_argument(
+        "--records",
+        metavar="DIR",
+        default="hvslab-records",
+        help="save every trial's records there as it runs, one CSV + JSON per trial (default: ./hvslab-records)",
+    )
     w.add_argument("--no-records", action="store_true", help="keep the records in memory only")
 
     from hvslab.studies import (
@@ -207,9 +243,11 @@ def cmd_trial(args) -> int:
         for rec in runner.run():
             if not args.json:
                 e = rec.error_um_deg
-                print(f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
-                      f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
-                      f"sigma {rec.sigma_px:6.2f}px")
+                print(
+                    f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
+                    f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
+                    f"sigma {rec.sigma_px:6.2f}px"
+                )
     except KeyboardInterrupt:
         if args.out is not None and runner.records:  # keep what has run
             write_records(args.out, runner)
@@ -222,8 +260,9 @@ def cmd_trial(args) -> int:
         from core.studies.reproduce import fig4, trial_result
 
         c = runner.config
-        fig4(args.plot, trial_result("trial", "hvslab trial", runner),
-             title=f"{c.scenario} · {c.method} (seed {c.seed})")
+        fig4(
+            args.plot, trial_result("trial", "hvslab trial", runner), title=f"{c.scenario} · {c.method} (seed {c.seed})"
+        )
     if args.json:
         print(json.dumps(summary))
     else:
@@ -236,8 +275,9 @@ def cmd_sweep_z(args) -> int:
     from core.studies.scenarios import z_sweep
     from core.trial import build_microscope
 
-    zs, G = z_sweep(build_microscope(TrialConfig(noise=args.noise, seed=args.seed,
-                                                 defocus_px_per_m=args.defocus_gain * 1e3)))
+    zs, G = z_sweep(
+        build_microscope(TrialConfig(noise=args.noise, seed=args.seed, defocus_px_per_m=args.defocus_gain * 1e3))
+    )
     if args.json:
         print(json.dumps({"z_um": [round(z * 1e6, 3) for z in zs], "G_per_pixel": [float(g) for g in G]}))
     else:
@@ -263,11 +303,13 @@ def cmd_bench(args) -> int:
     else:
         for size, r in result.items():
             runs = "" if r["repeat"] == 1 else f", fastest of {r['repeat']} runs"
-            print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
-                  f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
-                  f"whole step with the simulated stage {r['step_ms']:.2f} ms; "
-                  f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
-                  f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
+            print(
+                f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
+                f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
+                f"whole step with the simulated stage {r['step_ms']:.2f} ms; "
+                f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
+                f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})"
+            )
     return 0
 
 
@@ -282,20 +324,34 @@ def cmd_calibrate(args) -> int:
         except OSError as exc:
             raise UsageError(f"--plot {args.plot}: cannot write it ({exc.strerror or exc})") from None
     if args.json:
-        print(json.dumps({
-            "m_px_per_mm": r.m_px_per_mm,
-            "model_m_px_per_mm": r.model_m_px_per_m * 1e-3 if np.isfinite(r.model_m_px_per_m) else None,
-            "focus_um": r.focus_z_m * 1e6, "peak_um": r.peak_z_m * 1e6,
-            "residual_px": r.residual_px, "frames": len(r.z_m), "frames_used": int(r.used.sum()),
-            "z_um": [round(z * 1e6, 3) for z in r.z_m], "G_per_pixel": r.G_per_pixel.tolist(),
-            **{k: [s if np.isfinite(s) else None for s in v.tolist()]
-               for k, v in (("sigma_px", r.sigma_px), ("model_sigma_px", r.model_sigma_px))},
-            "used": r.used.tolist()}, allow_nan=False))
+        print(
+            json.dumps(
+                {
+                    "m_px_per_mm": r.m_px_per_mm,
+                    "model_m_px_per_mm": r.model_m_px_per_m * 1e-3 if np.isfinite(r.model_m_px_per_m) else None,
+                    "focus_um": r.focus_z_m * 1e6,
+                    "peak_um": r.peak_z_m * 1e6,
+                    "residual_px": r.residual_px,
+                    "frames": len(r.z_m),
+                    "frames_used": int(r.used.sum()),
+                    "z_um": [round(z * 1e6, 3) for z in r.z_m],
+                    "G_per_pixel": r.G_per_pixel.tolist(),
+                    **{
+                        k: [s if np.isfinite(s) else None for s in v.tolist()]
+                        for k, v in (("sigma_px", r.sigma_px), ("model_sigma_px", r.model_sigma_px))
+                    },
+                    "used": r.used.tolist(),
+                },
+                allow_nan=False,
+            )
+        )
     else:
-        print(f"m = {r.m_px_per_mm:.3f} px/mm (eq. 15; {r.model_m_px_per_m * 1e-3:.3f} by the controller's "
-              f"defocus model), focus z = {r.focus_z_m * 1e6:.2f} µm "
-              f"(G peaks at {r.peak_z_m * 1e6:.2f} µm), residual {r.residual_px:.3f} px rms "
-              f"over {int(r.used.sum())} of {len(r.z_m)} frames")
+        print(
+            f"m = {r.m_px_per_mm:.3f} px/mm (eq. 15; {r.model_m_px_per_m * 1e-3:.3f} by the controller's "
+            f"defocus model), focus z = {r.focus_z_m * 1e6:.2f} µm "
+            f"(G peaks at {r.peak_z_m * 1e6:.2f} µm), residual {r.residual_px:.3f} px rms "
+            f"over {int(r.used.sum())} of {len(r.z_m)} frames"
+        )
         if args.plot is not None:
             print(f"wrote {args.plot}")
     return 0
@@ -316,8 +372,10 @@ def cmd_serve(args) -> int:
             with tempfile.TemporaryFile(dir=folder):
                 pass
         except OSError as exc:
-            raise UsageError(f"--records {args.records}: cannot write there ({exc.strerror or exc}); "
-                             "use another folder or --no-records") from None
+            raise UsageError(
+                f"--records {args.records}: cannot write there ({exc.strerror or exc}); "
+                "use another folder or --no-records"
+            ) from None
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
     serve(host=args.host, port=args.port, settings=settings)
     return 0
@@ -342,8 +400,9 @@ def cmd_plot(args) -> int:
     summary = meta.get("summary") or {"converged": False, "iterations": len(records)}
     title = f"{args.records.stem}" + (f" · {meta['status']}" if "status" in meta else "")
     errors_m = np.array([r.error_um_deg[:3] for r in records]) * 1e-6
-    trial = TrialResult("plot", str(args.records), TrialConfig(), summary, records, errors_m,
-                        np.zeros((1, 1), np.float32), None)
+    trial = TrialResult(
+        "plot", str(args.records), TrialConfig(), summary, records, errors_m, np.zeros((1, 1), np.float32), None
+    )
     out = args.out if args.out is not None else args.records.with_suffix(".png")
     fig4(out, trial, title=title, trajectory_title="(d) die position from the target (camera frame)")
     print(f"wrote {out}")

@@ -59,7 +59,7 @@ def results_block(readme: str) -> str:
     begin, end = readme.find(RESULTS_BEGIN), readme.find(RESULTS_END)
     if begin < 0 or end < begin:
         raise ValueError(f"the README has no {RESULTS_BEGIN} ... {RESULTS_END} block")
-    return readme[begin + len(RESULTS_BEGIN):end].strip()
+    return readme[begin + len(RESULTS_BEGIN) : end].strip()
 
 
 def with_results_block(readme: str, table: str) -> str:
@@ -94,12 +94,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.update_docs is not None:
         docs_paths(args.update_docs)
         command = command_line(args.out, args.seed, args.quick) + " --update-docs"
-    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress,
-                        command=command)
+    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress, command=command)
     for c in results["claims"]:
         print(f"[{'ok' if c['holds'] else 'FAIL'}] {c['where']}: {c['claim']} -- {c['evidence']}")
-    print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} "
-          f"in {time.perf_counter() - t0:.0f} s")
+    print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} in {time.perf_counter() - t0:.0f} s")
     if args.update_docs is not None:
         print("updated " + ", ".join(str(p) for p in update_docs(args.update_docs, results)))
     return 0
@@ -107,16 +105,29 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``reproduce`` to an argparse subparsers object; sets ``func``."""
-    p = subparsers.add_parser("reproduce", help="run Section IV of the paper and write its figures and report.md",
-                              description="Run the paper's experiments (Sec. IV) on the simulator; write "
-                                          "Figs. 3-8 as PNG, report.md and results.json into --out.")
+    p = subparsers.add_parser(
+        "reproduce",
+        help="run Section IV of the paper and write its figures and report.md",
+        description="Run the paper's experiments (Sec. IV) on the simulator; write "
+        "Figs. 3-8 as PNG, report.md and results.json into --out.",
+    )
     p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
     p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
-    p.add_argument("--quick", action="store_true",
-                   help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
-    p.add_argument("--update-docs", type=Path, nargs="?", const=Path("."), default=None, metavar="ROOT",
-                   help="also write the results table into README.md (between its results markers), "
-                        "docs/results.md and docs/results.json under ROOT (default: the current directory)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)",
+    )
+    p.add_argument(
+        "--update-docs",
+        type=Path,
+        nargs="?",
+        const=Path("."),
+        default=None,
+        metavar="ROOT",
+        help="also write the results table into README.md (between its results markers), "
+        "docs/results.md and docs/results.json under ROOT (default: the current directory)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reproduce)
     return p
@@ -136,15 +147,28 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for b in boxes:
         print(f"  {b.name}: {b.describe()}", file=sys.stderr)
     try:
-        res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
-                        progress=not args.no_progress, tol_um=args.success_um, tol_deg=args.success_deg)
+        res = run_sweep(
+            specs,
+            args.out,
+            resume=args.resume,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=not args.no_progress,
+            tol_um=args.success_um,
+            tol_deg=args.success_deg,
+        )
     except KeyboardInterrupt:
-        print(f"finished trials are kept in {parts_dir(Path(args.out))}; rerun with --resume to go on",
-              file=sys.stderr)
+        print(f"finished trials are kept in {parts_dir(Path(args.out))}; rerun with --resume to go on", file=sys.stderr)
         raise
     summary = summarize(res.records, args.success_um, args.success_deg)
-    summary.update(trials=len(specs), ran=res.ran, resumed=res.skipped, seed=args.seed,
-                   max_iterations=args.max_iter, boxes={b.name: b.describe() for b in boxes})
+    summary.update(
+        trials=len(specs),
+        ran=res.ran,
+        resumed=res.skipped,
+        seed=args.seed,
+        max_iterations=args.max_iter,
+        boxes={b.name: b.describe() for b in boxes},
+    )
     png, js = companion_paths(res.out)
     heatmap(png, res.records, args.success_um, args.success_deg)
     atomic_write_bytes(js, (json.dumps(summary, indent=1) + "\n").encode())
@@ -156,30 +180,58 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``sweep`` to an argparse subparsers object; sets ``func``."""
     p = subparsers.add_parser(
-        "sweep", help="Monte-Carlo convergence domain of the servo laws, on Dask",
+        "sweep",
+        help="Monte-Carlo convergence domain of the servo laws, on Dask",
         description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
-                    "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
-                    "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
-                    "sweep.parts/ the moment it completes.")
+        "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
+        "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
+        "sweep.parts/ the moment it completes.",
+    )
     p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
     p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
-    p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
-                   help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
-                        "(default: paper and doubled, clipped to the stage's travel)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
-                                                          "(default: a LocalCluster on this machine)")
-    p.add_argument("--workers", type=whole_number(0), default=None,
-                   help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
+    p.add_argument(
+        "--box",
+        action="append",
+        metavar="NAME=X,Y,Z,RX,RY,RZ",
+        help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
+        "(default: paper and doubled, clipped to the stage's travel)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="existing Dask scheduler, e.g. tcp://HOST:8786 (default: a LocalCluster on this machine)",
+    )
+    p.add_argument(
+        "--workers",
+        type=whole_number(0),
+        default=None,
+        help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)",
+    )
     p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
-    p.add_argument("--resume", action="store_true",
-                   help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)",
+    )
     p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
-    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
-                   help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
-    p.add_argument("--success-um", type=finite_number(0.0, strict=True), default=SUCCESS_UM,
-                   help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
-    p.add_argument("--success-deg", type=finite_number(0.0, strict=True), default=SUCCESS_DEG,
-                   help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
+    p.add_argument(
+        "--max-iter",
+        type=whole_number(1),
+        default=DEFAULT_MAX_ITERATIONS,
+        help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})",
+    )
+    p.add_argument(
+        "--success-um",
+        type=finite_number(0.0, strict=True),
+        default=SUCCESS_UM,
+        help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)",
+    )
+    p.add_argument(
+        "--success-deg",
+        type=finite_number(0.0, strict=True),
+        default=SUCCESS_DEG,
+        help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)
     return p
@@ -190,7 +242,9 @@ def parse_microscope(text: str) -> Microscope:
     try:
         m, d = (float(v) for v in text.split(":"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100"
+        ) from None
     lo, hi = MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3
     if not (math.isfinite(m) and m > 0):
         raise argparse.ArgumentTypeError(f"{text!r}: the defocus gain must be a number > 0 px/mm")
@@ -207,17 +261,30 @@ def parquet_path(text: str) -> Path:
     return path
 
 
-
 def cmd_dof_study(args: argparse.Namespace) -> int:
     microscopes = args.microscope or [Microscope(m, d) for m, d in DEFAULT_MICROSCOPES]
     specs = study_specs(microscopes, args.seeds, args.interaction, args.max_iter)
-    print(f"{len(specs)} trials: {len(microscopes)} microscope(s) x {args.seeds} seed(s) x {len(CASES)}",
-          file=sys.stderr)
+    print(
+        f"{len(specs)} trials: {len(microscopes)} microscope(s) x {args.seeds} seed(s) x {len(CASES)}", file=sys.stderr
+    )
     res = run_sweep(specs, args.out, resume=args.resume, workers=args.workers, progress=not args.no_progress)
     rows = verdicts(res.records)
     js, png = dof_companion_paths(res.out)
-    atomic_write_bytes(js, (json.dumps({"interaction": args.interaction, "max_iterations": args.max_iter,
-                                         "ivb_bounds": IVB_BOUNDS, "verdicts": rows}, indent=1) + "\n").encode())
+    atomic_write_bytes(
+        js,
+        (
+            json.dumps(
+                {
+                    "interaction": args.interaction,
+                    "max_iterations": args.max_iter,
+                    "ivb_bounds": IVB_BOUNDS,
+                    "verdicts": rows,
+                },
+                indent=1,
+            )
+            + "\n"
+        ).encode(),
+    )
     verdict_map(png, rows, microscopes)
     print(format_verdicts(rows))
     print(res.report(js, png))
@@ -229,22 +296,43 @@ def cmd_dof_study(args: argparse.Namespace) -> int:
 def add_dof_study_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``dof-study`` to an argparse subparsers object; sets ``func``."""
     p = subparsers.add_parser(
-        "dof-study", help="which microscopes (depth of field, perspective) reproduce Sec. IV-B and IV-C",
+        "dof-study",
+        help="which microscopes (depth of field, perspective) reproduce Sec. IV-B and IV-C",
         description="For each microscope M:D (blur px per mm of defocus : projection distance mm) and seed, "
-                    "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
-                    "and says which of the paper's claims hold.")
-    p.add_argument("--microscope", type=parse_microscope, action="append", metavar="M:D",
-                   help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
+        "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
+        "and says which of the paper's claims hold.",
+    )
+    p.add_argument(
+        "--microscope",
+        type=parse_microscope,
+        action="append",
+        metavar="M:D",
+        help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")",
+    )
     p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
-    p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
-                   help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
-                        "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
-                        "away from focus at m = 40)")
-    p.add_argument("--max-iter", type=whole_number(1), default=DOF_MAX_ITERATIONS,
-                   help=f"iteration cap per trial (default {DOF_MAX_ITERATIONS})")
-    p.add_argument("--workers", type=whole_number(0), default=None,
-                   help="Dask worker processes (default: CPU count; 0 = serial, no Dask)")
-    p.add_argument("--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)")
+    p.add_argument(
+        "--interaction",
+        choices=("current", "desired", "mean"),
+        default="current",
+        help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
+        "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
+        "away from focus at m = 40)",
+    )
+    p.add_argument(
+        "--max-iter",
+        type=whole_number(1),
+        default=DOF_MAX_ITERATIONS,
+        help=f"iteration cap per trial (default {DOF_MAX_ITERATIONS})",
+    )
+    p.add_argument(
+        "--workers",
+        type=whole_number(0),
+        default=None,
+        help="Dask worker processes (default: CPU count; 0 = serial, no Dask)",
+    )
+    p.add_argument(
+        "--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)"
+    )
     p.add_argument("--resume", action="store_true", help="skip the trials already done with the same definition")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the verdicts as one JSON line last")

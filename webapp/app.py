@@ -118,8 +118,13 @@ class Presenter:
         traj = snap.trajectory_camera
         key = (snap.trial_id, len(traj))
         last = self._shown.get("trajectory")
-        if key != last and (exact or last is None or last[0] != snap.trial_id or len(traj) < 2
-                            or np.linalg.norm(traj[-1] - self._shown["trajectory_end"]) > self.visible_m):
+        if key != last and (
+            exact
+            or last is None
+            or last[0] != snap.trial_id
+            or len(traj) < 2
+            or np.linalg.norm(traj[-1] - self._shown["trajectory_end"]) > self.visible_m
+        ):
             self._shown["trajectory"] = key
             self._shown["trajectory_end"] = traj[-1] if len(traj) else np.zeros(3)
             self.scene.show_trajectory(traj)
@@ -180,8 +185,12 @@ def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = App
     the network and says so.
     """
     if host in _ALL_INTERFACES:
-        print(f"hvslab: warning: serving on all network interfaces ({host or '0.0.0.0'}): anyone who can reach "
-              "this machine can open and drive the lab", file=sys.stderr, flush=True)
+        print(
+            f"hvslab: warning: serving on all network interfaces ({host or '0.0.0.0'}): anyone who can reach "
+            "this machine can open and drive the lab",
+            file=sys.stderr,
+            flush=True,
+        )
     server = viser.ViserServer(host=host, port=port, verbose=False)
     app = None
     stop = threading.Event()

@@ -96,8 +96,7 @@ class LabScene:
         sc.configure_default_lights(enabled=True, cast_shadow=False)
         sc.configure_environment_map(None if style.lean_lighting else "warehouse")
         if style.lean_lighting:
-            sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100),
-                                    intensity=1.6)
+            sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100), intensity=1.6)
         server.initial_camera.position = style.camera_position
         server.initial_camera.look_at = style.camera_look_at
         server.initial_camera.up = (0.0, 0.0, 1.0)
@@ -106,33 +105,80 @@ class LabScene:
         g = statics.geometry
         base_z = float(np.min(g.base_joints[:, 2]))
         if style.floor_grid:
-            sc.add_grid("/floor", 0.4, 0.4, plane="xy", cell_size=0.01, section_size=0.05,
-                        position=(0.0, 0.0, base_z - style.base_height_m), fade_distance=1.0)
-        sc.add_cylinder("/stage/base", radius=style.base_radius_m, height=style.base_height_m,
-                        color=style.base_color, position=(0.0, 0.0, base_z - style.base_height_m / 2))
-        sc.add_point_cloud("/stage/base_joints", points=np.asarray(g.base_joints, np.float32),
-                           colors=style.leg_color, point_size=style.joint_size_m, point_shape="circle")
-        self.legs = sc.add_line_segments("/stage/legs", points=self._leg_points(np.zeros(6)),
-                                         colors=style.leg_color, thickness=style.leg_thickness_m)
+            sc.add_grid(
+                "/floor",
+                0.4,
+                0.4,
+                plane="xy",
+                cell_size=0.01,
+                section_size=0.05,
+                position=(0.0, 0.0, base_z - style.base_height_m),
+                fade_distance=1.0,
+            )
+        sc.add_cylinder(
+            "/stage/base",
+            radius=style.base_radius_m,
+            height=style.base_height_m,
+            color=style.base_color,
+            position=(0.0, 0.0, base_z - style.base_height_m / 2),
+        )
+        sc.add_point_cloud(
+            "/stage/base_joints",
+            points=np.asarray(g.base_joints, np.float32),
+            colors=style.leg_color,
+            point_size=style.joint_size_m,
+            point_shape="circle",
+        )
+        self.legs = sc.add_line_segments(
+            "/stage/legs", points=self._leg_points(np.zeros(6)), colors=style.leg_color, thickness=style.leg_thickness_m
+        )
         self.platform = sc.add_frame("/stage/platform", show_axes=False)
-        sc.add_cylinder("/stage/platform/plate", radius=style.plate_radius_m, height=style.plate_thickness_m,
-                        color=style.plate_color, position=(0.0, 0.0, -style.plate_thickness_m / 2))
-        sc.add_point_cloud("/stage/platform/joints", points=np.asarray(g.platform_joints, np.float32),
-                           colors=style.leg_color, point_size=style.joint_size_m, point_shape="circle")
-        sc.add_mesh_trimesh("/stage/platform/die", die_mesh(statics.die),
-                            position=tuple(statics.T_PD[:3, 3]), wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]))
+        sc.add_cylinder(
+            "/stage/platform/plate",
+            radius=style.plate_radius_m,
+            height=style.plate_thickness_m,
+            color=style.plate_color,
+            position=(0.0, 0.0, -style.plate_thickness_m / 2),
+        )
+        sc.add_point_cloud(
+            "/stage/platform/joints",
+            points=np.asarray(g.platform_joints, np.float32),
+            colors=style.leg_color,
+            point_size=style.joint_size_m,
+            point_shape="circle",
+        )
+        sc.add_mesh_trimesh(
+            "/stage/platform/die",
+            die_mesh(statics.die),
+            position=tuple(statics.T_PD[:3, 3]),
+            wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]),
+        )
         self._add_microscope()
         spec = statics.die.spec
         T = die_transform(statics, np.zeros(6))
         self.gizmo = sc.add_transform_controls(
-            "/target", scale=style.gizmo_scale_m, line_width=3.0, depth_test=False,
-            position=tuple(T[:3, 3]), wxyz=wxyz_from_matrix(T[:3, :3]))
-        sc.add_box("/target/ghost", color=style.ghost_color,
-                   dimensions=(spec.width_m, spec.height_m, spec.thickness_m),
-                   position=(0.0, 0.0, -spec.thickness_m / 2), opacity=style.ghost_opacity)
+            "/target",
+            scale=style.gizmo_scale_m,
+            line_width=3.0,
+            depth_test=False,
+            position=tuple(T[:3, 3]),
+            wxyz=wxyz_from_matrix(T[:3, :3]),
+        )
+        sc.add_box(
+            "/target/ghost",
+            color=style.ghost_color,
+            dimensions=(spec.width_m, spec.height_m, spec.thickness_m),
+            position=(0.0, 0.0, -spec.thickness_m / 2),
+            opacity=style.ghost_opacity,
+        )
         self.trajectory = sc.add_line_segments(
-            "/trajectory", points=np.zeros((1, 2, 3), np.float32), colors=style.trajectory_color,
-            thickness=style.trajectory_thickness_px, thickness_units="screen", visible=False)
+            "/trajectory",
+            points=np.zeros((1, 2, 3), np.float32),
+            colors=style.trajectory_color,
+            thickness=style.trajectory_thickness_px,
+            thickness_units="screen",
+            visible=False,
+        )
         self._shown_traj_len = -1
 
     def _add_microscope(self) -> None:
@@ -141,16 +187,35 @@ class LabScene:
         d = s.projection_distance_m
         fov = 2.0 * math.atan(h * s.pixel_m / 2.0 / d)
         aspect = w / h
-        cam = sc.add_frame("/microscope", show_axes=False, position=tuple(s.T_Fc[:3, 3]),
-                           wxyz=wxyz_from_matrix(s.T_Fc[:3, :3]))
+        cam = sc.add_frame(
+            "/microscope", show_axes=False, position=tuple(s.T_Fc[:3, 3]), wxyz=wxyz_from_matrix(s.T_Fc[:3, :3])
+        )
         del cam
         # Camera frame: OpenCV convention (z along the optical axis, towards the die).
-        sc.add_camera_frustum("/microscope/frustum", fov=fov, aspect=aspect, scale=frustum_scale(fov, aspect, d),
-                              color=st.frustum_color, thickness=1.5, thickness_units="screen")
-        sc.add_cylinder("/microscope/objective", radius=st.objective_radius_m, height=st.objective_length_m,
-                        color=st.microscope_color, opacity=0.45, position=(0.0, 0.0, st.objective_length_m / 2))
-        sc.add_cylinder("/microscope/body", radius=st.body_radius_m, height=st.body_length_m,
-                        color=st.microscope_color, position=(0.0, 0.0, -st.body_length_m / 2))
+        sc.add_camera_frustum(
+            "/microscope/frustum",
+            fov=fov,
+            aspect=aspect,
+            scale=frustum_scale(fov, aspect, d),
+            color=st.frustum_color,
+            thickness=1.5,
+            thickness_units="screen",
+        )
+        sc.add_cylinder(
+            "/microscope/objective",
+            radius=st.objective_radius_m,
+            height=st.objective_length_m,
+            color=st.microscope_color,
+            opacity=0.45,
+            position=(0.0, 0.0, st.objective_length_m / 2),
+        )
+        sc.add_cylinder(
+            "/microscope/body",
+            radius=st.body_radius_m,
+            height=st.body_length_m,
+            color=st.microscope_color,
+            position=(0.0, 0.0, -st.body_length_m / 2),
+        )
 
     def _leg_points(self, q: Array) -> NDArray[np.float32]:
         g = self.statics.geometry

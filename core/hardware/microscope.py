@@ -158,7 +158,9 @@ class SimulatedMicroscope:
         px, py = die.pitch_m
         rows, cols = die.shape
         # Die-plane metres -> texture (column, row), texel centres at integers (Die's convention).
-        self._texture_from_die = np.array([[1 / px, 0.0, cols / 2 - 0.5], [0.0, -1 / py, rows / 2 - 0.5], [0.0, 0.0, 1.0]])
+        self._texture_from_die = np.array(
+            [[1 / px, 0.0, cols / 2 - 0.5], [0.0, -1 / py, rows / 2 - 0.5], [0.0, 0.0, 1.0]]
+        )
         self._bank = _noise_bank(config.seed)
         self.reseed(config.seed)
         # Camera pose in F: above the focal plane, optical axis down.
@@ -175,8 +177,9 @@ class SimulatedMicroscope:
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
 
     @staticmethod
-    def _mip_levels(texture: NDArray[np.float32], texels_per_px: float, background: float,
-                    levels: int = MIP_LEVELS) -> list[NDArray[np.float32] | None] | None:
+    def _mip_levels(
+        texture: NDArray[np.float32], texels_per_px: float, background: float, levels: int = MIP_LEVELS
+    ) -> list[NDArray[np.float32] | None] | None:
         """Area-averaged copies of the texture, texel 2^k of the original at index k (k >= 1;
         the texture padded with background to a multiple of 2^levels so every level halves
         exactly), or None where the pixel is not 2, 4, 8 ... texels."""
@@ -196,7 +199,9 @@ class SimulatedMicroscope:
     @staticmethod
     def _prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
         sigma_tex = o.sigma_optics_px * o.pixel_m / die.texel_m
-        return cv2.GaussianBlur(np.ascontiguousarray(die.albedo, np.float32), (0, 0), sigma_tex, borderType=cv2.BORDER_REFLECT)
+        return cv2.GaussianBlur(
+            np.ascontiguousarray(die.albedo, np.float32), (0, 0), sigma_tex, borderType=cv2.BORDER_REFLECT
+        )
 
     # -- geometry ------------------------------------------------------------------------
     def die_in_camera(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -243,9 +248,12 @@ class SimulatedMicroscope:
         o = self.config.optics
         shift = np.array([[1.0, 0.0, -margin_px], [0.0, 1.0, -margin_px], [0.0, 0.0, 1.0]])
         return cv2.warpPerspective(
-            self._texture, self._texture_from_view(T_cD) @ shift, (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
+            self._texture,
+            self._texture_from_view(T_cD) @ shift,
+            (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=o.background_albedo,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=o.background_albedo,
         )
 
     def _texture_from_view(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -303,8 +311,10 @@ class SimulatedMicroscope:
             f = 2 ** int(math.floor(math.log2(min(large) / DOWNSAMPLED_MIN_SIGMA_PX)))
             f = min(f, int(4 * 2 ** (len(self._mips) - 1) / self._texels_per_px))  # the coarsest mip's pitch
             coarse, grid_margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
-        return [self._mip_blur(coarse, f, grid_margin, s) if use_mip else next(blurred)[view]
-                for s, use_mip in zip(sigmas_px, mip)]
+        return [
+            self._mip_blur(coarse, f, grid_margin, s) if use_mip else next(blurred)[view]
+            for s, use_mip in zip(sigmas_px, mip)
+        ]
 
     def _mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]:
         """The scene on a grid of pitch f px reaching ``reach_px`` beyond the view (rounded
@@ -314,14 +324,20 @@ class SimulatedMicroscope:
         margin = -(-(reach_px + 2 * f) // f) * f
         gw, gh = (4 * -(-(n + 2 * margin) // f) for n in (self.width, self.height))
         # grid pixel j's centre sits at view coordinate pitch j + (pitch - 1) / 2 - margin
-        grid_to_view = np.array([[pitch, 0.0, (pitch - 1) / 2 - margin],
-                                 [0.0, pitch, (pitch - 1) / 2 - margin], [0.0, 0.0, 1.0]])
+        grid_to_view = np.array(
+            [[pitch, 0.0, (pitch - 1) / 2 - margin], [0.0, pitch, (pitch - 1) / 2 - margin], [0.0, 0.0, 1.0]]
+        )
         k = int(round(math.log2(pitch * self._texels_per_px)))
         s = 2.0**k  # mip texel i's centre sits at full texel (i + 0.5) s - 0.5
         level_from_texture = np.array([[1 / s, 0.0, 0.5 / s - 0.5], [0.0, 1 / s, 0.5 / s - 0.5], [0.0, 0.0, 1.0]])
-        fine = cv2.warpPerspective(self._mips[k], level_from_texture @ self._texture_from_view(T_cD) @ grid_to_view, (gw, gh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                   borderMode=cv2.BORDER_CONSTANT,
-                                   borderValue=self.config.optics.background_albedo)
+        fine = cv2.warpPerspective(
+            self._mips[k],
+            level_from_texture @ self._texture_from_view(T_cD) @ grid_to_view,
+            (gw, gh),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=self.config.optics.background_albedo,
+        )
         return cv2.resize(fine, (gw // 4, gh // 4), interpolation=cv2.INTER_AREA), margin
 
     def _mip_blur(self, coarse: NDArray[np.float32], f: int, margin: int, sigma_px: float) -> NDArray[np.float32]:
@@ -330,8 +346,13 @@ class SimulatedMicroscope:
         coarse = cv2.GaussianBlur(coarse, (0, 0), math.sqrt((sigma_px / f) ** 2 - 0.25), borderType=cv2.BORDER_REFLECT)
         # coarse pixel c's centre sits at view coordinate f c + (f - 1) / 2 - margin
         c = (margin - (f - 1) / 2) / f
-        return cv2.warpAffine(coarse, np.array([[1 / f, 0.0, c], [0.0, 1 / f, c]]), (self.width, self.height),
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            coarse,
+            np.array([[1 / f, 0.0, c], [0.0, 1 / f, c]]),
+            (self.width, self.height),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
 
     def _small_blur(self, T_cD: NDArray[np.float64], var_grid: NDArray[np.float32]) -> NDArray[np.float32]:
         """The view blurred per pixel by variance v < 0.49 px^2 (from the 13 x 17 grid): the
@@ -387,7 +408,9 @@ class SimulatedMicroscope:
             sign = 1.0 if self._rng.random() < 0.5 else -1.0
             # Electron noise std sqrt(electrons + read^2), drawn straight in grey levels.
             std = cv2.sqrt(cv2.addWeighted(albedo, gain, albedo, 0.0, ambient_e + sensor.read_noise_e**2))
-            noise = cv2.multiply(std, self._bank[start : start + n].reshape(albedo.shape), scale=self.noise_scale * sign * grey)
+            noise = cv2.multiply(
+                std, self._bank[start : start + n].reshape(albedo.shape), scale=self.noise_scale * sign * grey
+            )
         else:
             noise = np.zeros_like(albedo)
         # Signal plus noise in grey levels, rounded and saturated to 8 bits in one pass.

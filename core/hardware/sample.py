@@ -100,10 +100,7 @@ class DieSpec:
         if rows < 1 or cols < 1:
             raise ValueError("DieSpec.texel_m is larger than the die")
         if rows * cols > _MAX_TEXELS:
-            raise ValueError(
-                f"DieSpec gives a {rows}x{cols} texture (> {_MAX_TEXELS} texels); "
-                "increase texel_m"
-            )
+            raise ValueError(f"DieSpec gives a {rows}x{cols} texture (> {_MAX_TEXELS} texels); increase texel_m")
 
     @property
     def texture_shape(self) -> tuple[int, int]:
@@ -179,7 +176,7 @@ class Die:
 
     # -- resampling ------------------------------------------------------------------------
 
-    def downsampled(self, texel_m: float) -> "Die":
+    def downsampled(self, texel_m: float) -> Die:
         """Area-averaged copy with texels of about ``texel_m`` metres (cv2.INTER_AREA).
 
         The new texture still covers exactly the die face, with
@@ -327,8 +324,7 @@ def _four_colouring(rng, nbrs):
             if not free:
                 return True
             # DSATUR: most distinct neighbour colours first, then highest degree
-            k = max(free, key=lambda q: (len({colour[m] for m in nbrs[q]} - {None}),
-                                         len(nbrs[q]), tie[q]))
+            k = max(free, key=lambda q: (len({colour[m] for m in nbrs[q]} - {None}), len(nbrs[q]), tie[q]))
             for c in rng.permutation(4):
                 budget[0] -= 1
                 if budget[0] < 0:
@@ -448,6 +444,7 @@ def _pat_sram(rng, h, w, px):
     tile = np.concatenate([tile, tile[:, ::-1]], axis=1)  # mirrored cell pairs, as in SRAM
     tile = np.concatenate([tile, tile[::-1]], axis=0)
     img = np.tile(tile, (-(-h // tile.shape[0]), -(-w // tile.shape[1])))[:h, :w].copy()
+
     # irregular banks separated by periphery (decoders / sense amplifiers)
     def cuts(n):
         out, p = [], 0
@@ -513,8 +510,7 @@ def _pat_analog(rng, h, w, px):
         cv2.rectangle(img, (c, r), (c + size, r + size), 0.1, -1)
         pts, k, lo, hi = [], 0, 0, size
         while hi - lo > 2 * (tw + sp):
-            pts += [(c + lo, r + lo + (k and tw + sp)), (c + hi, r + lo), (c + hi, r + hi),
-                    (c + lo, r + hi)]
+            pts += [(c + lo, r + lo + (k and tw + sp)), (c + hi, r + lo), (c + hi, r + hi), (c + lo, r + hi)]
             lo += tw + sp
             hi -= tw + sp
             k = 1
@@ -651,15 +647,20 @@ def _paint_pad_ring(img, spec, px, rng):
     io0, io1 = px(180.0), ring
     band = io1 - io0
     img[io0:io1, io0 : W - io0] = 0.42 + 0.3 * (_pat_logic(rng, band, W - 2 * io0, px) - 0.5)
-    img[H - io1 : H - io0, io0 : W - io0] = 0.42 + 0.3 * (
-        _pat_logic(rng, band, W - 2 * io0, px) - 0.5)
+    img[H - io1 : H - io0, io0 : W - io0] = 0.42 + 0.3 * (_pat_logic(rng, band, W - 2 * io0, px) - 0.5)
     side = np.rot90(_pat_logic(rng, band, H - 2 * io0, px))
     img[io0 : H - io0, io0:io1] = 0.42 + 0.3 * (side - 0.5)
     side = np.rot90(_pat_logic(rng, band, H - 2 * io0, px))
     img[io0 : H - io0, W - io1 : W - io0] = 0.42 + 0.3 * (side - 0.5)
     # outer frame: scribe remnant, seal ring with two thin dark lines, dark gap
-    frame = [(0.0, 15.0, 0.12), (15.0, 45.0, 0.72), (22.0, 24.5, 0.3), (36.0, 38.5, 0.3),
-             (45.0, 70.0, 0.2), (170.0, 180.0, 0.2)]
+    frame = [
+        (0.0, 15.0, 0.12),
+        (15.0, 45.0, 0.72),
+        (22.0, 24.5, 0.3),
+        (36.0, 38.5, 0.3),
+        (45.0, 70.0, 0.2),
+        (170.0, 180.0, 0.2),
+    ]
     for a, b, val in frame:
         a, b = px.pos(a), px.pos(b)
         img[a:b, a : W - a] = val
@@ -688,8 +689,7 @@ def _paint_pad_ring(img, spec, px, rng):
                     cy = int(rng.integers(inset, pad - inset))
                     cx = int(rng.integers(inset, along - inset))
                     ax = (px(rng.uniform(6.0, 14.0)), px(rng.uniform(4.0, 9.0)))
-                    cv2.ellipse(tile, (cx, cy), ax, float(rng.uniform(0, 180)), 0, 360,
-                                0.45, -1)
+                    cv2.ellipse(tile, (cx, cy), ax, float(rng.uniform(0, 180)), 0, 360, 0.45, -1)
                 # connection to the IO cell
                 tw = px(rng.uniform(15.0, 30.0))
                 a = pos + along // 2 - tw // 2
@@ -748,8 +748,10 @@ def _paint_marks(img, spec, px, rng, blocks):
         _cross(img, r, c, px, rng)
     # a big chip title and a copyright line in random blocks
     if blocks:
-        for text, h_um in ((f"HVSLAB-{chr(65 + spec.seed % 26)}{spec.seed % 97:02d}", 250.0),
-                           ("(C) 2015 ICRA DEFOCUS", 60.0)):
+        for text, h_um in (
+            (f"HVSLAB-{chr(65 + spec.seed % 26)}{spec.seed % 97:02d}", 250.0),
+            ("(C) 2015 ICRA DEFOCUS", 60.0),
+        ):
             b = blocks[int(rng.integers(0, len(blocks)))]
             fs, thick = px(h_um) / 22.0, max(1, px(h_um / 7.0))
             (tw, th), _ = cv2.getTextSize(text, _FONT, fs, thick)
@@ -771,8 +773,9 @@ def _add_grain(img, spec, px):
     est = float(noise[::7, ::7].std()) or 1.0
     img += noise * (0.02 / est)
     # smooth, non-periodic mm-scale shading (uneven planarisation / illumination of the wafer)
-    lo = rng.standard_normal((max(2, int(spec.height_m / 1e-3) + 2),
-                              max(2, int(spec.width_m / 1e-3) + 2))).astype(np.float32)
+    lo = rng.standard_normal((max(2, int(spec.height_m / 1e-3) + 2), max(2, int(spec.width_m / 1e-3) + 2))).astype(
+        np.float32
+    )
     shade = cv2.resize(lo, (W, H), interpolation=cv2.INTER_CUBIC)
     img += 0.03 * shade
 
@@ -915,8 +918,10 @@ def die_mesh(die: Die, max_texture_px: int = 2048):
 
     quads = [
         # (4 corners counter-clockwise seen from outside, uvs)
-        ([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)],
-         [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]),  # top, +z
+        (
+            [(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)],
+            [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)],
+        ),  # top, +z
         ([(x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0)], corner_uv),  # bottom, -z
         ([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], corner_uv),  # -y
         ([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)], corner_uv),  # +y

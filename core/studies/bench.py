@@ -16,8 +16,9 @@ SIZES = ((659, 494), (320, 240))
 trial stops unconverged, so that median covers the approach only (refine_total_ms is null)."""
 
 
-def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
-                        repeat: int = 1, one_core: bool = False) -> dict[str, dict[str, float | None]]:
+def iteration_benchmark(
+    max_iterations: int = 150, warmup: int = 3, repeat: int = 1, one_core: bool = False
+) -> dict[str, dict[str, float | None]]:
     """Run a paper-6dof trial at each size; return median render/features/control/total ms.
 
     With ``repeat`` > 1 the same seeded trial runs that many times (identical work, iteration
@@ -37,18 +38,30 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     out: dict[str, dict[str, float | None]] = {}
     for w, h in SIZES:
         before = cpu_times()
-        runs = [_timed_trial(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
-                             die, warmup, one_core) for _ in range(repeat)]
+        runs = [
+            _timed_trial(
+                scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
+                die,
+                warmup,
+                one_core,
+            )
+            for _ in range(repeat)
+        ]
         if len({t.shape for t, _ in runs}) != 1:
             raise ValueError(f"the repeated {w}x{h} trials differ in length: not the same work")
         times = np.min([t for t, _ in runs], axis=0)  # (iterations, 5): render, features, control, total, step
         refining = runs[0][1]
         r, f, c, total, step = times.T
         out[f"{w}x{h}"] = {
-            "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
-            "control_ms": float(np.median(c)), "total_ms": float(np.median(total)), "step_ms": float(np.median(step)),
-            "iterations": len(total), "repeat": repeat,
-            "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
+            "render_ms": float(np.median(r)),
+            "features_ms": float(np.median(f)),
+            "control_ms": float(np.median(c)),
+            "total_ms": float(np.median(total)),
+            "step_ms": float(np.median(step)),
+            "iterations": len(total),
+            "repeat": repeat,
+            "approach_total_ms": _median(total[~refining]),
+            "refine_total_ms": _median(total[refining]),
             "cpu_steal_pct": steal_percent(before, cpu_times()),
         }
     return out

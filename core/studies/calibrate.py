@@ -80,7 +80,8 @@ MIN_FRAME_PX = 64
 _UNITS_M = {"nm": 1e-9, "um": 1e-6, "µm": 1e-6, "μm": 1e-6, "mm": 1e-3, "m": 1.0}
 _Z_TOKEN = re.compile(
     r"(?<![a-z])z[=_:]?(?P<value>[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:e[+-]?\d+)?)(?P<unit>nm|um|µm|μm|mm|m)(?![a-z])",
-    re.IGNORECASE)
+    re.IGNORECASE,
+)
 _DUPLICATE_RESOLUTION_M = 1e-9
 
 
@@ -162,7 +163,9 @@ def _read_csv(path: Path, key: str) -> dict[str, float]:
             reader = csv.DictReader(f)
             header = [h.strip().lower() for h in reader.fieldnames or []]
             if key not in header or "z_um" not in header:
-                raise ValueError(f"{_shown(path.name)}: needs the columns {key},z_um (found {','.join(header) or 'none'})")
+                raise ValueError(
+                    f"{_shown(path.name)}: needs the columns {key},z_um (found {','.join(header) or 'none'})"
+                )
             rows = [{h.strip().lower(): (v or "").strip() for h, v in row.items() if h is not None} for row in reader]
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ValueError(f"{_shown(path.name)}: cannot read it ({exc})") from None
@@ -206,8 +209,11 @@ def _decode(path: Path) -> NDArray[np.uint8]:
 
 def _image_folder(folder: Path) -> tuple[list[float], list[NDArray[np.uint8]], list[str]]:
     try:
-        files = sorted(p for p in folder.iterdir()
-                       if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted(
+            p
+            for p in folder.iterdir()
+            if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES
+        )
     except OSError as exc:
         raise ValueError(f"{_shown(str(folder))}: cannot list it ({exc.strerror or exc})") from None
     table = folder / ZSTACK_CSV
@@ -232,8 +238,10 @@ def _video_table(video: Path) -> Path:
     for candidate in (video.with_suffix(".csv"), video.parent / ZSTACK_CSV):
         if candidate.is_file():
             return candidate
-    raise ValueError(f"{_shown(video.name)}: a video needs its z values in {_shown(video.with_suffix('.csv').name)} "
-                     f"(or {ZSTACK_CSV}) beside it, columns frame,z_um")
+    raise ValueError(
+        f"{_shown(video.name)}: a video needs its z values in {_shown(video.with_suffix('.csv').name)} "
+        f"(or {ZSTACK_CSV}) beside it, columns frame,z_um"
+    )
 
 
 def _video(video: Path) -> tuple[list[float], list[NDArray[np.uint8]], list[str]]:
@@ -263,7 +271,9 @@ def _video(video: Path) -> tuple[list[float], list[NDArray[np.uint8]], list[str]
         raise ValueError(f"{_shown(video.name)}: no frames could be read")
     for k in sorted(by_frame):
         if not 0 <= k < len(frames):
-            raise ValueError(f"{_shown(table.name)}: frame {k} is not in {_shown(video.name)} ({len(frames)} frames, from 0)")
+            raise ValueError(
+                f"{_shown(table.name)}: frame {k} is not in {_shown(video.name)} ({len(frames)} frames, from 0)"
+            )
     for k in range(len(frames)):
         if k not in by_frame:
             raise ValueError(f"{_shown(video.name)}: no z for frame {k} in {_shown(table.name)}")
@@ -284,11 +294,14 @@ def read_zstack(path: str | Path, border: int = 10) -> ZStack:
     shape = frames[0].shape
     for frame, name in zip(frames, names):
         if frame.shape != shape:
-            raise ValueError(f"{name} is {frame.shape[1]}x{frame.shape[0]} px, {names[0]} "
-                             f"{shape[1]}x{shape[0]}: all frames must have one size")
+            raise ValueError(
+                f"{name} is {frame.shape[1]}x{frame.shape[0]} px, {names[0]} "
+                f"{shape[1]}x{shape[0]}: all frames must have one size"
+            )
     if min(shape) < max(MIN_FRAME_PX, 4 * border):
-        raise ValueError(f"frames of {shape[1]}x{shape[0]} px are too small "
-                         f"(at least {max(MIN_FRAME_PX, 4 * border)} px a side)")
+        raise ValueError(
+            f"frames of {shape[1]}x{shape[0]} px are too small (at least {max(MIN_FRAME_PX, 4 * border)} px a side)"
+        )
     if len(frames) < MIN_FRAMES:
         raise ValueError(f"{len(frames)} frames: a z-stack needs at least {MIN_FRAMES}")
     z_m = np.asarray(z, float)
@@ -296,8 +309,7 @@ def read_zstack(path: str | Path, border: int = 10) -> ZStack:
     ticks = np.round(z_m[order] / _DUPLICATE_RESOLUTION_M)
     if np.any(same := ticks[1:] == ticks[:-1]):
         k = int(np.argmax(same))
-        raise ValueError(f"{names[order[k]]} and {names[order[k + 1]]} have the same z "
-                         f"({z_m[order[k]] * 1e6:g} µm)")
+        raise ValueError(f"{names[order[k]]} and {names[order[k + 1]]} have the same z ({z_m[order[k]] * 1e6:g} µm)")
     return ZStack(z_m[order], np.stack([frames[i] for i in order]), tuple(names[i] for i in order), str(path))
 
 
@@ -318,11 +330,12 @@ def _single_peak(G: NDArray[np.float64], floor: float, names: tuple[str, ...]) -
         raise ValueError("no single peak of G: no frame's gradient energy rises above the sensor noise")
     high = np.flatnonzero(G > 0.5 * G[top])
     if high[0] == 0 or high[-1] == len(G) - 1:
-        raise ValueError(f"no single peak of G: it stays above half its peak ({names[top]}) up to an end "
-                         "of the stack; extend the z range past focus on both sides")
+        raise ValueError(
+            f"no single peak of G: it stays above half its peak ({names[top]}) up to an end "
+            "of the stack; extend the z range past focus on both sides"
+        )
     if len(high) != high[-1] - high[0] + 1:
-        raise ValueError(f"no single peak of G: it rises above half its peak ({names[top]}) in more than "
-                         "one z range")
+        raise ValueError(f"no single peak of G: it rises above half its peak ({names[top]}) in more than one z range")
     return top
 
 
@@ -349,21 +362,25 @@ def _fit_slope(z: NDArray, sigma: NDArray) -> tuple[float, float, float, float]:
     def residual(p):
         return np.sqrt(np.maximum(p[0] ** 2 * (u - p[1]) ** 2 + p[2], 0.0)) - sigma
 
-    fit = least_squares(residual, start, x_scale=np.array([start[0], 0.1 * (u.max() - u.min()), max(1.0, abs(start[2]))]))
+    fit = least_squares(
+        residual, start, x_scale=np.array([start[0], 0.1 * (u.max() - u.min()), max(1.0, abs(start[2]))])
+    )
     m_mm, zf_mm, q = fit.x
     return abs(m_mm) * 1e3, zf_mm * 1e-3, float(q), float(np.sqrt(np.mean(fit.fun**2)))
 
 
-def _blur_table(reference: NDArray, sigma_max: float, floor: float,
-                borders: tuple[int, ...]) -> tuple[NDArray, NDArray]:
+def _blur_table(
+    reference: NDArray, sigma_max: float, floor: float, borders: tuple[int, ...]
+) -> tuple[NDArray, NDArray]:
     """(sigmas, the scene's G of ``reference`` blurred by each, one row per border): eq. 13 by
     :func:`core.blur.gaussian_blurs`. Unblurred, the noise's G ``floor`` is taken off; blurred,
     the reference's noise adds a tenth of it at 1 px and an eightieth at 2 px, and is left in."""
     sigmas = np.concatenate([[0.0], np.geomspace(0.05, 1.25 * sigma_max, BLUR_TABLE_SIZE - 1)])
     frame = np.asarray(reference, np.float32)
     blurred = gaussian_blurs(frame, list(sigmas[1:]))
-    return sigmas, np.array([[gradient_energy(frame, border) - floor, *(gradient_energy(b, border) for b in blurred)]
-                             for border in borders])
+    return sigmas, np.array(
+        [[gradient_energy(frame, border) - floor, *(gradient_energy(b, border) for b in blurred)] for border in borders]
+    )
 
 
 def _read_sigma(ratio: NDArray, sigmas: NDArray, table_ratio: NDArray) -> NDArray:
@@ -395,8 +412,10 @@ def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     inner = border + math.ceil(3.0 * sigma_max)
     inner_scene = np.array([gradient_energy(frame, inner) for frame in stack.frames]) - floor
     if not inner_scene[top] > max(MIN_SIGNAL_TO_FLOOR * floor, 1e-6):
-        raise ValueError(f"the sharpest frame ({stack.names[top]}) shows no detail above the sensor noise "
-                         f"more than {inner} px in from its border, where the blur is read")
+        raise ValueError(
+            f"the sharpest frame ({stack.names[top]}) shows no detail above the sensor noise "
+            f"more than {inner} px in from its border, where the blur is read"
+        )
     sigmas, (table_G, table_inner) = _blur_table(stack.frames[top], sigma_max, floor, (border, inner))
     sigma = _read_sigma(inner_scene / inner_scene[top], sigmas, table_inner / inner_scene[top])
     model = DefocusModel(stack.frames[top], border, noise_var)
@@ -406,17 +425,35 @@ def calibrate(stack: ZStack, border: int = 10) -> Calibration:
     used = (ratio <= MAX_RATIO) & (scene >= MIN_SIGNAL_TO_FLOOR * floor) & (sigma <= sigma_max)
     below, above = int(np.sum(used[:top])), int(np.sum(used[top + 1 :]))
     if min(below, above) < MIN_FIT_FRAMES_PER_SIDE:
-        raise ValueError(f"too few frames read a blur ({below} below the peak, {above} above; "
-                         f"{MIN_FIT_FRAMES_PER_SIDE} each side needed): G must fall under half its peak "
-                         f"and stay above the noise, blur up to {sigma_max:.0f} px")
+        raise ValueError(
+            f"too few frames read a blur ({below} below the peak, {above} above; "
+            f"{MIN_FIT_FRAMES_PER_SIDE} each side needed): G must fall under half its peak "
+            f"and stay above the noise, blur up to {sigma_max:.0f} px"
+        )
     m, z_f, q, rms = _fit_slope(z[used], sigma[used])
     curve_z = np.union1d(np.linspace(z[0], z[-1], 400), z_f + np.linspace(-3.0, 3.0, 121) / m)
     curve_z = curve_z[(curve_z >= z[0]) & (curve_z <= z[-1])]
     curve_sigma = np.sqrt(np.maximum(m**2 * (curve_z - z_f) ** 2 + q, 0.0))
     curve_G = floor + np.interp(curve_sigma, sigmas, table_G)
-    return Calibration(stack.source, stack.names, z, G, sigma, model_sigma, used, m,
-                       _model_slope(z[used], model_sigma[used]), z_f, _peak_vertex(z, scene, top), q, rms,
-                       floor, top, curve_z, curve_G)
+    return Calibration(
+        stack.source,
+        stack.names,
+        z,
+        G,
+        sigma,
+        model_sigma,
+        used,
+        m,
+        _model_slope(z[used], model_sigma[used]),
+        z_f,
+        _peak_vertex(z, scene, top),
+        q,
+        rms,
+        floor,
+        top,
+        curve_z,
+        curve_G,
+    )
 
 
 def calibrate_path(path: str | Path, border: int = 10) -> Calibration:
@@ -432,17 +469,27 @@ def simulated_zs(z_from_m: float, z_to_m: float, step_m: float) -> NDArray[np.fl
     return np.round((z_from_m + step_m * np.arange(n)) * 1e9) * 1e-9
 
 
-def write_simulated_zstack(directory: str | Path, z_from_m: float, z_to_m: float, step_m: float,
-                           m_px_per_m: float = 40e3, noise: float = 1.0, seed: int = 0,
-                           width_px: int = 320, height_px: int = 240, suffix: str = ".png") -> list[Path]:
+def write_simulated_zstack(
+    directory: str | Path,
+    z_from_m: float,
+    z_to_m: float,
+    step_m: float,
+    m_px_per_m: float = 40e3,
+    noise: float = 1.0,
+    seed: int = 0,
+    width_px: int = 320,
+    height_px: int = 240,
+    suffix: str = ".png",
+) -> list[Path]:
     """Render the simulated microscope at stage poses (0, 0, z, 0, 0, 0) into ``directory``,
     one ``z_<z>um<suffix>`` file per z. The focus is at z = 0 (``focus_at`` the home pose) and
     m of eq. 15 is ``m_px_per_m``: what :func:`calibrate` should recover."""
     from core.servo.config import TrialConfig
     from core.trial import build_microscope
 
-    microscope = build_microscope(TrialConfig(width_px=width_px, height_px=height_px,
-                                              defocus_px_per_m=m_px_per_m, noise=noise, seed=seed))
+    microscope = build_microscope(
+        TrialConfig(width_px=width_px, height_px=height_px, defocus_px_per_m=m_px_per_m, noise=noise, seed=seed)
+    )
     microscope.focus_at(np.zeros(6))
     folder = Path(directory)
     folder.mkdir(parents=True, exist_ok=True)
@@ -464,13 +511,18 @@ def plot_calibration(result: Calibration, path: str | Path, title: str | None = 
 
     z_mm = result.z_m * 1e3
     fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
-    ax.plot(result.curve_z_m * 1e3, result.curve_G, "-", color="C0",
-            label=f"sharpest frame blurred by eq. 15, m = {result.m_px_per_mm:.2f} px/mm (rms {result.residual_px:.2f} px)")
+    ax.plot(
+        result.curve_z_m * 1e3,
+        result.curve_G,
+        "-",
+        color="C0",
+        label=f"sharpest frame blurred by eq. 15, m = {result.m_px_per_mm:.2f} px/mm (rms {result.residual_px:.2f} px)",
+    )
     ax.plot(z_mm[result.used], result.G_per_pixel[result.used], "o", ms=4, color="C1", label="frames fitted")
-    ax.plot(z_mm[~result.used], result.G_per_pixel[~result.used], "o", ms=4, mfc="none", color="C1",
-            label="other frames")
-    ax.axvline(result.focus_z_m * 1e3, color="C2", ls="--", lw=1,
-               label=f"focus z = {result.focus_z_m * 1e6:.2f} µm")
+    ax.plot(
+        z_mm[~result.used], result.G_per_pixel[~result.used], "o", ms=4, mfc="none", color="C1", label="other frames"
+    )
+    ax.axvline(result.focus_z_m * 1e3, color="C2", ls="--", lw=1, label=f"focus z = {result.focus_z_m * 1e6:.2f} µm")
     ax.axhline(result.noise_floor, color="0.6", ls=":", lw=1, label="sensor noise floor")
     ax.set_xlabel("z (mm)")
     ax.set_ylabel("image gradient G per pixel (grey²/px²)")
@@ -480,4 +532,3 @@ def plot_calibration(result: Calibration, path: str | Path, title: str | None = 
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
-

@@ -32,14 +32,30 @@ from core.studies.reproduce import HEAVY_BLUR_START_UM_DEG, PAPER_IVB_ERROR
 from core.studies.scenarios import offsets_from_um_deg, scenario_config
 from core.studies.sweep import TrialSpec
 
-IVB_BOUNDS = {"err_x_um": 0.2, "err_y_um": 0.2, "err_z_um": 0.2, "err_rx_deg": PAPER_IVB_ERROR["rx_deg"],
-              "err_ry_deg": PAPER_IVB_ERROR["ry_deg"], "err_rz_deg": PAPER_IVB_ERROR["rz_deg"]}
+IVB_BOUNDS = {
+    "err_x_um": 0.2,
+    "err_y_um": 0.2,
+    "err_z_um": 0.2,
+    "err_rx_deg": PAPER_IVB_ERROR["rx_deg"],
+    "err_ry_deg": PAPER_IVB_ERROR["ry_deg"],
+    "err_rz_deg": PAPER_IVB_ERROR["rz_deg"],
+}
 """|final error| bounds of the IV-B verdict: the paper's z accuracy (0.17 µm, rounded up) on every
 translation and its rotations (0.027°, 0.036°, 0.003°), all from Sec. IV-B."""
 
 CASES = ("6dof", "compare-hybrid", "compare-intensity", "far-hybrid", "far-intensity")
-DEFAULT_MICROSCOPES = ((40.0, 100.0), (20.0, 100.0), (17.5, 100.0), (10.0, 100.0), (40.0, 300.0), (10.0, 300.0),
-                       (6.0, 300.0), (40.0, 600.0), (10.0, 600.0), (3.0, 600.0))
+DEFAULT_MICROSCOPES = (
+    (40.0, 100.0),
+    (20.0, 100.0),
+    (17.5, 100.0),
+    (10.0, 100.0),
+    (40.0, 300.0),
+    (10.0, 300.0),
+    (6.0, 300.0),
+    (40.0, 600.0),
+    (10.0, 600.0),
+    (3.0, 600.0),
+)
 """(m px/mm, d mm): hvslab's default microscope (40, 100), deeper depths of field and farther
 perspective centres, and three points at m d = 1750-1800 px, near where the intensity-only
 baseline's blur bias overtakes its scale cue between 2 and 2.8 mm of defocus."""
@@ -58,8 +74,12 @@ class Microscope:
         return f"m{self.m_px_per_mm:g}-d{self.distance_mm:g}"
 
 
-def study_specs(microscopes: list[Microscope], seeds: int = 1, interaction: str = "current",
-                max_iterations: int = DEFAULT_MAX_ITERATIONS) -> list[TrialSpec]:
+def study_specs(
+    microscopes: list[Microscope],
+    seeds: int = 1,
+    interaction: str = "current",
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> list[TrialSpec]:
     """The five trials of each microscope and seed (the intensity-only law with ``interaction``)."""
     if len({mc.label for mc in microscopes}) != len(microscopes):
         raise ValueError("each microscope may be given once")
@@ -70,11 +90,16 @@ def study_specs(microscopes: list[Microscope], seeds: int = 1, interaction: str 
             for case in CASES:
                 method = "intensity" if case.endswith("intensity") else "hybrid"
                 extra = {"start_offset": far, "scenario": "heavy-blur"} if case.startswith("far") else {}
-                cfg = scenario_config("paper-6dof" if case == "6dof" else "paper-compare", method=method,
-                                      interaction=interaction if method == "intensity" else "desired",
-                                      defocus_px_per_m=mc.m_px_per_mm * 1e3,
-                                      projection_distance_m=mc.distance_mm * 1e-3, seed=seed,
-                                      max_iterations=max_iterations, **extra)
+                cfg = scenario_config(
+                    "paper-6dof" if case == "6dof" else "paper-compare",
+                    method=method,
+                    interaction=interaction if method == "intensity" else "desired",
+                    defocus_px_per_m=mc.m_px_per_mm * 1e3,
+                    projection_distance_m=mc.distance_mm * 1e-3,
+                    seed=seed,
+                    max_iterations=max_iterations,
+                    **extra,
+                )
                 specs.append(TrialSpec(f"{mc.label}-s{seed}-{case}", mc.label, seed, cfg))
     return specs
 
@@ -100,15 +125,25 @@ def verdicts(records: list[dict]) -> list[dict]:
         both = bool(ch["converged"] and ci["converged"])
         better = both and zh < zi and ch["iterations"] < ci["iterations"]
         far = bool(fh["converged"] and not fi["converged"])
-        out.append({
-            "microscope": label, "seed": seed, "ivb": ivb, "compare": better, "far": far,
-            "all": ivb and better and far, "compare_both_converge": both,
-            "ivb_evidence": (_outcome(b) if not b["converged"] else
-                             f"{b['iterations']} it." + ("" if not over else ", over: " + ", ".join(
-                                 f"{c[4:]} {b[c]:+.3g}" for c in over))),
-            "compare_evidence": f"hybrid {_outcome(ch)}; intensity {_outcome(ci)}",
-            "far_evidence": f"hybrid {_outcome(fh)}; intensity {_outcome(fi)}",
-        })
+        out.append(
+            {
+                "microscope": label,
+                "seed": seed,
+                "ivb": ivb,
+                "compare": better,
+                "far": far,
+                "all": ivb and better and far,
+                "compare_both_converge": both,
+                "ivb_evidence": (
+                    _outcome(b)
+                    if not b["converged"]
+                    else f"{b['iterations']} it."
+                    + ("" if not over else ", over: " + ", ".join(f"{c[4:]} {b[c]:+.3g}" for c in over))
+                ),
+                "compare_evidence": f"hybrid {_outcome(ch)}; intensity {_outcome(ci)}",
+                "far_evidence": f"hybrid {_outcome(fh)}; intensity {_outcome(fi)}",
+            }
+        )
     return out
 
 
@@ -122,12 +157,16 @@ def _outcome(r: dict) -> str:
 def format_verdicts(rows: list[dict]) -> str:
     """A Markdown table, one row per microscope and seed."""
     mark = {True: "yes", False: "no"}
-    lines = ["| microscope | seed | IV-B (6dof) | IV-C (compare) | far (2.8 mm) | all |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| microscope | seed | IV-B (6dof) | IV-C (compare) | far (2.8 mm) | all |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for v in rows:
-        lines.append(f"| {v['microscope']} | {v['seed']} | {mark[v['ivb']]}: {v['ivb_evidence']} | "
-                     f"{mark[v['compare']]}: {v['compare_evidence']} | {mark[v['far']]}: {v['far_evidence']} | "
-                     f"{mark[v['all']]} |")
+        lines.append(
+            f"| {v['microscope']} | {v['seed']} | {mark[v['ivb']]}: {v['ivb_evidence']} | "
+            f"{mark[v['compare']]}: {v['compare_evidence']} | {mark[v['far']]}: {v['far_evidence']} | "
+            f"{mark[v['all']]} |"
+        )
     return "\n".join(lines)
 
 
@@ -153,8 +192,10 @@ def verdict_map(path: Path, rows: list[dict], microscopes: list[Microscope]) -> 
         ax.annotate(text, (d, m), textcoords="offset points", xytext=(11, 0), ha="left", va="center", fontsize=7)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    for axis, values in ((ax.xaxis, [mc.distance_mm for mc in microscopes]),
-                         (ax.yaxis, [mc.m_px_per_mm for mc in microscopes])):
+    for axis, values in (
+        (ax.xaxis, [mc.distance_mm for mc in microscopes]),
+        (ax.yaxis, [mc.m_px_per_mm for mc in microscopes]),
+    ):
         axis.set_ticks(sorted(set(values)), [f"{v:g}" for v in sorted(set(values))])
         axis.set_minor_formatter(NullFormatter())
     ax.margins(0.12)
@@ -165,9 +206,12 @@ def verdict_map(path: Path, rows: list[dict], microscopes: list[Microscope]) -> 
     ax.set_ylabel("defocus gain m (blur px per mm)")
     ax.grid(True, which="major", alpha=0.3)
     seeds = len({v["seed"] for v in rows})
-    ax.set_title(f"Which claims hold for all of {seeds} seed(s): B = IV-B (6dof), 2 = both laws converge from "
-                 "2 mm,\nC = IV-C (2 and the hybrid has the smaller |z| in fewer iterations), F = only the hybrid "
-                 "converges from 2.8 mm", fontsize=8)
+    ax.set_title(
+        f"Which claims hold for all of {seeds} seed(s): B = IV-B (6dof), 2 = both laws converge from "
+        "2 mm,\nC = IV-C (2 and the hybrid has the smaller |z| in fewer iterations), F = only the hybrid "
+        "converges from 2.8 mm",
+        fontsize=8,
+    )
     fig.savefig(path)
 
 

@@ -30,9 +30,9 @@ import csv
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -107,25 +107,54 @@ def plan(seed: int = 0, quick: bool = False) -> list[Run]:
     n = QUICK_MAX_ITERATIONS if quick else FULL_MAX_ITERATIONS
     heavy = offsets_from_um_deg(HEAVY_BLUR_START_UM_DEG)
     return [
-        Run("paper-6dof", "Sec. IV-B, Figs. 4-5: hybrid from the paper-6dof start",
-            scenario_config("paper-6dof", method="hybrid", seed=seed, max_iterations=n)),
-        Run("compare-intensity", "Sec. IV-C, Fig. 6: intensity-only from the paper-compare start",
-            scenario_config("paper-compare", method="intensity", seed=seed, max_iterations=n)),
-        Run("compare-hybrid", "Sec. IV-C, Fig. 7: hybrid from the paper-compare start",
-            scenario_config("paper-compare", method="hybrid", seed=seed, max_iterations=n)),
-        Run("light-hybrid", "Sec. IV-D, Fig. 8: hybrid, light stepped at iteration 8",
-            scenario_config("paper-light", method="hybrid", seed=seed, max_iterations=n)),
-        Run("heavy-blur-intensity", "Sec. IV-C (end): intensity-only from the heavy-blur start",
-            scenario_config("paper-compare", method="intensity", seed=seed, max_iterations=n,
-                            start_offset=heavy, scenario="heavy-blur")),
-        Run("heavy-blur-hybrid", "Sec. IV-C (end): hybrid from the heavy-blur start",
-            scenario_config("paper-compare", method="hybrid", seed=seed, max_iterations=n,
-                            start_offset=heavy, scenario="heavy-blur")),
+        Run(
+            "paper-6dof",
+            "Sec. IV-B, Figs. 4-5: hybrid from the paper-6dof start",
+            scenario_config("paper-6dof", method="hybrid", seed=seed, max_iterations=n),
+        ),
+        Run(
+            "compare-intensity",
+            "Sec. IV-C, Fig. 6: intensity-only from the paper-compare start",
+            scenario_config("paper-compare", method="intensity", seed=seed, max_iterations=n),
+        ),
+        Run(
+            "compare-hybrid",
+            "Sec. IV-C, Fig. 7: hybrid from the paper-compare start",
+            scenario_config("paper-compare", method="hybrid", seed=seed, max_iterations=n),
+        ),
+        Run(
+            "light-hybrid",
+            "Sec. IV-D, Fig. 8: hybrid, light stepped at iteration 8",
+            scenario_config("paper-light", method="hybrid", seed=seed, max_iterations=n),
+        ),
+        Run(
+            "heavy-blur-intensity",
+            "Sec. IV-C (end): intensity-only from the heavy-blur start",
+            scenario_config(
+                "paper-compare",
+                method="intensity",
+                seed=seed,
+                max_iterations=n,
+                start_offset=heavy,
+                scenario="heavy-blur",
+            ),
+        ),
+        Run(
+            "heavy-blur-hybrid",
+            "Sec. IV-C (end): hybrid from the heavy-blur start",
+            scenario_config(
+                "paper-compare", method="hybrid", seed=seed, max_iterations=n, start_offset=heavy, scenario="heavy-blur"
+            ),
+        ),
     ]
 
 
-def run_trial(run: Run, die=None, snapshots: tuple[int, ...] = SNAPSHOT_ITERATIONS,
-              on_iteration: Callable[[IterationRecord], None] | None = None) -> TrialResult:
+def run_trial(
+    run: Run,
+    die=None,
+    snapshots: tuple[int, ...] = SNAPSHOT_ITERATIONS,
+    on_iteration: Callable[[IterationRecord], None] | None = None,
+) -> TrialResult:
     """Run one trial to its stop, keeping what the figures need."""
     runner = ServoRunner(run.config, die)
     initial, errors = None, {}
@@ -142,12 +171,25 @@ def run_trial(run: Run, die=None, snapshots: tuple[int, ...] = SNAPSHOT_ITERATIO
     return trial_result(run.key, run.what, runner, initial, errors)
 
 
-def trial_result(key: str, what: str, runner: ServoRunner, initial_image: np.ndarray | None = None,
-                 error_images: dict[int, np.ndarray] | None = None) -> TrialResult:
+def trial_result(
+    key: str,
+    what: str,
+    runner: ServoRunner,
+    initial_image: np.ndarray | None = None,
+    error_images: dict[int, np.ndarray] | None = None,
+) -> TrialResult:
     """What the figures need of a finished (or stopped) runner's trial."""
-    return TrialResult(key, what, runner.config, runner.summary(), list(runner.records),
-                       np.array(runner.trajectory, float).reshape(-1, 3),
-                       np.asarray(runner.desired_image, np.float32).copy(), initial_image, error_images or {})
+    return TrialResult(
+        key,
+        what,
+        runner.config,
+        runner.summary(),
+        list(runner.records),
+        np.array(runner.trajectory, float).reshape(-1, 3),
+        np.asarray(runner.desired_image, np.float32).copy(),
+        initial_image,
+        error_images or {},
+    )
 
 
 # -- analysis -------------------------------------------------------------------------------
@@ -187,10 +229,13 @@ def _trial_numbers(t: TrialResult) -> dict:
         "final_error": {k: float(v) for k, v in s["final_error"].items()},
         "start_offset_um_deg": [float(v) for v in np.asarray(t.config.start_offset) / np.r_[[UM] * 3, [DEG] * 3]],
         "light_levels_seen": sorted({float(v) for v in light}),
-        "first_iteration_at_each_light": {f"{lv:g}": int(next(r.iteration for r in t.records if r.light_level == lv))
-                                          for lv in sorted(set(light))},
-        "peak_speed": {"translation_mm_s": float(np.abs(t.velocities[:, :3]).max() * 1e3) if t.records else 0.0,
-                       "rotation_rad_s": float(np.abs(t.velocities[:, 3:]).max()) if t.records else 0.0},
+        "first_iteration_at_each_light": {
+            f"{lv:g}": int(next(r.iteration for r in t.records if r.light_level == lv)) for lv in sorted(set(light))
+        },
+        "peak_speed": {
+            "translation_mm_s": float(np.abs(t.velocities[:, :3]).max() * 1e3) if t.records else 0.0,
+            "rotation_rad_s": float(np.abs(t.velocities[:, 3:]).max()) if t.records else 0.0,
+        },
     }
 
 
@@ -206,32 +251,57 @@ def evaluate_claims(results: dict) -> list[dict]:
     zi, zh = abs(ci["final_error"]["z_um"]), abs(ch["final_error"]["z_um"])
     step_um = Z_SWEEP_MM[2] * 1e3
     claims = [
-        ("Fig. 3", "G per pixel has a single optimum, at focus",
-         g["peaks"] == 1 and abs(g["max_z_um"]) <= step_um,
-         f"{g['peaks']} peak(s); maximum at z = {g['max_z_um']:.0f} µm (grid step {step_um:.0f} µm)"),
-        ("Sec. IV-B", "the hybrid law converges from the paper-6dof start",
-         b["converged"], f"{b['stop_reason']} after {b['iterations']} iterations"),
-        ("Sec. IV-C", "both laws converge from the paper-compare start (2 mm z, 2° rz)",
-         ch["converged"] and ci["converged"],
-         f"hybrid: {ch['stop_reason']} after {ch['iterations']} iterations; "
-         f"intensity-only: {ci['stop_reason']} after {ci['iterations']} iterations"),
-        ("Sec. IV-C", "the hybrid law is more accurate on z than intensity-only",
-         ch["converged"] and zh < zi, f"|z error| hybrid {zh:.3f} µm vs intensity-only {zi:.3f} µm"
-                                      f" (hybrid {'converged' if ch['converged'] else 'did not converge'})"),
-        ("Sec. IV-C", "intensity-only fails from a heavily blurred start, the hybrid converges",
-         (not hi["converged"]) and hh["converged"],
-         f"intensity-only: {hi['stop_reason']}; hybrid: {hh['stop_reason']} after {hh['iterations']} iterations"),
+        (
+            "Fig. 3",
+            "G per pixel has a single optimum, at focus",
+            g["peaks"] == 1 and abs(g["max_z_um"]) <= step_um,
+            f"{g['peaks']} peak(s); maximum at z = {g['max_z_um']:.0f} µm (grid step {step_um:.0f} µm)",
+        ),
+        (
+            "Sec. IV-B",
+            "the hybrid law converges from the paper-6dof start",
+            b["converged"],
+            f"{b['stop_reason']} after {b['iterations']} iterations",
+        ),
+        (
+            "Sec. IV-C",
+            "both laws converge from the paper-compare start (2 mm z, 2° rz)",
+            ch["converged"] and ci["converged"],
+            f"hybrid: {ch['stop_reason']} after {ch['iterations']} iterations; "
+            f"intensity-only: {ci['stop_reason']} after {ci['iterations']} iterations",
+        ),
+        (
+            "Sec. IV-C",
+            "the hybrid law is more accurate on z than intensity-only",
+            ch["converged"] and zh < zi,
+            f"|z error| hybrid {zh:.3f} µm vs intensity-only {zi:.3f} µm"
+            f" (hybrid {'converged' if ch['converged'] else 'did not converge'})",
+        ),
+        (
+            "Sec. IV-C",
+            "intensity-only fails from a heavily blurred start, the hybrid converges",
+            (not hi["converged"]) and hh["converged"],
+            f"intensity-only: {hi['stop_reason']}; hybrid: {hh['stop_reason']} after {hh['iterations']} iterations",
+        ),
     ]
     base = ch["final_error"]
-    light_ok = (lt["converged"] and PAPER_LIGHT_ITERATION in lt["first_iteration_at_each_light"].values()
-                and _max_abs(lt["final_error"], ERROR_KEYS[:3]) <= max(PAPER_ACCURACY_UM, 2 * _max_abs(base, ERROR_KEYS[:3]))
-                and _max_abs(lt["final_error"], ERROR_KEYS[3:]) <= max(PAPER_ACCURACY_DEG, 2 * _max_abs(base, ERROR_KEYS[3:])))
-    claims.append(("Sec. IV-D", "the light step at iteration 8 is survived: convergence and accuracy unaffected",
-                   light_ok,
-                   f"{lt['stop_reason']} after {lt['iterations']} iterations; max |translation error| "
-                   f"{_max_abs(lt['final_error'], ERROR_KEYS[:3]):.3f} µm (without the step "
-                   f"{_max_abs(base, ERROR_KEYS[:3]):.3f} µm), max |rotation error| "
-                   f"{_max_abs(lt['final_error'], ERROR_KEYS[3:]):.4f}° (without {_max_abs(base, ERROR_KEYS[3:]):.4f}°)"))
+    light_ok = (
+        lt["converged"]
+        and PAPER_LIGHT_ITERATION in lt["first_iteration_at_each_light"].values()
+        and _max_abs(lt["final_error"], ERROR_KEYS[:3]) <= max(PAPER_ACCURACY_UM, 2 * _max_abs(base, ERROR_KEYS[:3]))
+        and _max_abs(lt["final_error"], ERROR_KEYS[3:]) <= max(PAPER_ACCURACY_DEG, 2 * _max_abs(base, ERROR_KEYS[3:]))
+    )
+    claims.append(
+        (
+            "Sec. IV-D",
+            "the light step at iteration 8 is survived: convergence and accuracy unaffected",
+            light_ok,
+            f"{lt['stop_reason']} after {lt['iterations']} iterations; max |translation error| "
+            f"{_max_abs(lt['final_error'], ERROR_KEYS[:3]):.3f} µm (without the step "
+            f"{_max_abs(base, ERROR_KEYS[:3]):.3f} µm), max |rotation error| "
+            f"{_max_abs(lt['final_error'], ERROR_KEYS[3:]):.4f}° (without {_max_abs(base, ERROR_KEYS[3:]):.4f}°)",
+        )
+    )
     return [{"where": w, "claim": c, "holds": bool(ok), "evidence": e} for w, c, ok, e in claims]
 
 
@@ -291,8 +361,9 @@ def fig3(path: Path, z_m: np.ndarray, G: np.ndarray, analysis: dict) -> None:
     fig = _figure(6.4, 4.0)
     ax = fig.add_subplot()
     ax.plot(z_m * 1e3, G, "o-", ms=2.5, lw=1)
-    ax.axvline(analysis["max_z_um"] / 1e3, color="k", ls=":", lw=0.8,
-               label=f"maximum at z = {analysis['max_z_um']:.0f} µm")
+    ax.axvline(
+        analysis["max_z_um"] / 1e3, color="k", ls=":", lw=0.8, label=f"maximum at z = {analysis['max_z_um']:.0f} µm"
+    )
     ax.set_xlabel("z position (mm)")
     ax.set_ylabel("image gradient per pixel G/N (grey²/px²)")
     ax.set_title("Fig. 3: image gradient per pixel vs z (40 µm steps)")
@@ -301,8 +372,12 @@ def fig3(path: Path, z_m: np.ndarray, G: np.ndarray, analysis: dict) -> None:
     fig.savefig(path)
 
 
-def fig4(path: Path, t: TrialResult, title: str = "Fig. 4: 6-DoF positioning, hybrid visual servoing",
-         trajectory_title: str = "(d) die trajectory in the camera frame") -> None:
+def fig4(
+    path: Path,
+    t: TrialResult,
+    title: str = "Fig. 4: 6-DoF positioning, hybrid visual servoing",
+    trajectory_title: str = "(d) die trajectory in the camera frame",
+) -> None:
     fig = _figure(11.0, 8.0)
     a = fig.add_subplot(2, 2, 1)
     _plot_velocities(a, t)
@@ -356,8 +431,9 @@ def fig5(path: Path, t: TrialResult) -> None:
             name = "last iteration" if k == last and k not in SNAPSHOT_ITERATIONS else f"iteration {k}"
             ax.set_title(f"({letter}) e_I at {name}" + (f" ({k})" if name == "last iteration" else ""))
         else:
-            ax.text(0.5, 0.5, f"the trial stopped at iteration {last}", ha="center", va="center",
-                    transform=ax.transAxes)
+            ax.text(
+                0.5, 0.5, f"the trial stopped at iteration {last}", ha="center", va="center", transform=ax.transAxes
+            )
             ax.set_title(f"({letter}) e_I at iteration {k}")
     for ax in axes.ravel():
         ax.set_xticks([])
@@ -404,12 +480,21 @@ def command_line(out: Path, seed: int, quick: bool) -> str:
 
 def _config_params(c: TrialConfig) -> dict:
     g = asdict(c.gains)
-    return {"method": c.method, "scenario": c.scenario,
-            "start_offset_um_deg": [round(float(v), 6) for v in np.asarray(c.start_offset) / np.r_[[UM] * 3, [DEG] * 3]],
-            "light_steps": [list(s) for s in c.light_steps], "max_iterations": c.max_iterations, "seed": c.seed,
-            "noise": c.noise, "image_px": [c.width_px, c.height_px], "interaction": c.interaction,
-            "light_compensation": c.light_compensation, "desired_frames": c.desired_frames, "gains": g,
-            "stop": asdict(c.stop)}
+    return {
+        "method": c.method,
+        "scenario": c.scenario,
+        "start_offset_um_deg": [round(float(v), 6) for v in np.asarray(c.start_offset) / np.r_[[UM] * 3, [DEG] * 3]],
+        "light_steps": [list(s) for s in c.light_steps],
+        "max_iterations": c.max_iterations,
+        "seed": c.seed,
+        "noise": c.noise,
+        "image_px": [c.width_px, c.height_px],
+        "interaction": c.interaction,
+        "light_compensation": c.light_compensation,
+        "desired_frames": c.desired_frames,
+        "gains": g,
+        "stop": asdict(c.stop),
+    }
 
 
 def write_report(path: Path, results: dict) -> None:
@@ -418,55 +503,88 @@ def write_report(path: Path, results: dict) -> None:
     ci, ch, lt = tr["compare-intensity"], tr["compare-hybrid"], tr["light-hybrid"]
     hi, hh = tr["heavy-blur-intensity"], tr["heavy-blur-hybrid"]
     yes = lambda t: "converged" if t["converged"] else "did not converge"  # noqa: E731
-    L = ["# Reproduction of Cui et al. (ICRA 2015), Section IV, on the hvslab simulator", "",
-         f"Command: `{results['command']}`", "",
-         "Every number in the column *ours* was measured in this run; the per-iteration data are in "
-         "`runs/*.csv` and `fig3_gradient_vs_z.csv`, all numbers in `results.json`. Final errors are the "
-         "simulator's true pose errors of the die in the camera frame where the trial stopped "
-         "(absolute values; the signed values are in `results.json`).", "",
-         "## Paper vs this run", "",
-         "| Figure | Quantity | Paper | Ours |", "|---|---|---|---|",
-         f"| Fig. 3 | optima of G per pixel over −2.3…+2.1 mm (40 µm steps) | single optimum | {g['peaks']} "
-         f"(maximum at z = {g['max_z_um']:.0f} µm, FWHM {g['fwhm_um']:.0f} µm) |"]
+    L = [
+        "# Reproduction of Cui et al. (ICRA 2015), Section IV, on the hvslab simulator",
+        "",
+        f"Command: `{results['command']}`",
+        "",
+        "Every number in the column *ours* was measured in this run; the per-iteration data are in "
+        "`runs/*.csv` and `fig3_gradient_vs_z.csv`, all numbers in `results.json`. Final errors are the "
+        "simulator's true pose errors of the die in the camera frame where the trial stopped "
+        "(absolute values; the signed values are in `results.json`).",
+        "",
+        "## Paper vs this run",
+        "",
+        "| Figure | Quantity | Paper | Ours |",
+        "|---|---|---|---|",
+        f"| Fig. 3 | optima of G per pixel over −2.3…+2.1 mm (40 µm steps) | single optimum | {g['peaks']} "
+        f"(maximum at z = {g['max_z_um']:.0f} µm, FWHM {g['fwhm_um']:.0f} µm) |",
+    ]
     for k, name in zip(ERROR_KEYS, ("x", "y", "z", "rx", "ry", "rz")):
         unit, digits = ("µm", 3) if k.endswith("um") else ("°", 4)
-        L.append(f"| Figs. 4-5 (IV-B) | final error {name} ({unit}) | {PAPER_IVB_ERROR[k]:g} | {_fmt(abs(b[k]), digits)} |")
-    L += [f"| Figs. 4-5 (IV-B) | outcome, iterations | converges (Fig. 5 shows iteration 82 and the last) | "
-          f"{yes(tr['paper-6dof'])}, {tr['paper-6dof']['iterations']} |",
-          f"| Figs. 6-7 (IV-C) | final z error, hybrid (µm) | {PAPER_IVC_Z_UM['hybrid']:g} | {_fmt(abs(ch['final_error']['z_um']), 3)} |",
-          f"| Figs. 6-7 (IV-C) | final z error, intensity-only (µm) | {PAPER_IVC_Z_UM['intensity']:g} | {_fmt(abs(ci['final_error']['z_um']), 3)} |"]
+        L.append(
+            f"| Figs. 4-5 (IV-B) | final error {name} ({unit}) | {PAPER_IVB_ERROR[k]:g} | {_fmt(abs(b[k]), digits)} |"
+        )
+    L += [
+        f"| Figs. 4-5 (IV-B) | outcome, iterations | converges (Fig. 5 shows iteration 82 and the last) | "
+        f"{yes(tr['paper-6dof'])}, {tr['paper-6dof']['iterations']} |",
+        f"| Figs. 6-7 (IV-C) | final z error, hybrid (µm) | {PAPER_IVC_Z_UM['hybrid']:g} | {_fmt(abs(ch['final_error']['z_um']), 3)} |",
+        f"| Figs. 6-7 (IV-C) | final z error, intensity-only (µm) | {PAPER_IVC_Z_UM['intensity']:g} | {_fmt(abs(ci['final_error']['z_um']), 3)} |",
+    ]
     for t, name in ((ch, "hybrid"), (ci, "intensity-only")):
-        L.append(f"| Figs. 6-7 (IV-C) | max final x, y error, {name} (µm) | < {PAPER_IVC_OTHER_UM:g} | "
-                 f"{_fmt(_max_abs(t['final_error'], ('x_um', 'y_um')), 3)} |")
-        L.append(f"| Figs. 6-7 (IV-C) | max final rx, ry, rz error, {name} (°) | < {PAPER_IVC_OTHER_DEG:g} | "
-                 f"{_fmt(_max_abs(t['final_error'], ERROR_KEYS[3:]), 4)} |")
-    L += [f"| Figs. 6-7 (IV-C) | iterations, hybrid vs intensity-only | intensity-only needs more | "
-          f"{ch['iterations']} ({yes(ch)}) vs {ci['iterations']} ({yes(ci)}) |",
-          f"| IV-C (end) | heavy-blur start (z 2.8 mm, rz 2°): intensity-only | fails to converge | "
-          f"{yes(hi)}: {_cell(hi['stop_reason'])} |",
-          f"| IV-C (end) | heavy-blur start: hybrid | converges | {yes(hh)}, {hh['iterations']} iterations |",
-          f"| Fig. 8 (IV-D) | light change | at iteration {PAPER_LIGHT_ITERATION} | light "
-          + ", ".join(f"{lv} from iteration {it}" for lv, it in lt["first_iteration_at_each_light"].items()) + " |",
-          f"| Fig. 8 (IV-D) | outcome | converges, accuracy unaffected | {yes(lt)}, {lt['iterations']} iterations |"]
+        L.append(
+            f"| Figs. 6-7 (IV-C) | max final x, y error, {name} (µm) | < {PAPER_IVC_OTHER_UM:g} | "
+            f"{_fmt(_max_abs(t['final_error'], ('x_um', 'y_um')), 3)} |"
+        )
+        L.append(
+            f"| Figs. 6-7 (IV-C) | max final rx, ry, rz error, {name} (°) | < {PAPER_IVC_OTHER_DEG:g} | "
+            f"{_fmt(_max_abs(t['final_error'], ERROR_KEYS[3:]), 4)} |"
+        )
+    L += [
+        f"| Figs. 6-7 (IV-C) | iterations, hybrid vs intensity-only | intensity-only needs more | "
+        f"{ch['iterations']} ({yes(ch)}) vs {ci['iterations']} ({yes(ci)}) |",
+        f"| IV-C (end) | heavy-blur start (z 2.8 mm, rz 2°): intensity-only | fails to converge | "
+        f"{yes(hi)}: {_cell(hi['stop_reason'])} |",
+        f"| IV-C (end) | heavy-blur start: hybrid | converges | {yes(hh)}, {hh['iterations']} iterations |",
+        f"| Fig. 8 (IV-D) | light change | at iteration {PAPER_LIGHT_ITERATION} | light "
+        + ", ".join(f"{lv} from iteration {it}" for lv, it in lt["first_iteration_at_each_light"].items())
+        + " |",
+        f"| Fig. 8 (IV-D) | outcome | converges, accuracy unaffected | {yes(lt)}, {lt['iterations']} iterations |",
+    ]
     for k, name in zip(ERROR_KEYS, ("x", "y", "z", "rx", "ry", "rz")):
         unit, digits = ("µm", 3) if k.endswith("um") else ("°", 4)
-        L.append(f"| Fig. 8 (IV-D) | final error {name} ({unit}), with / without the light step | "
-                 f"unaffected | {_fmt(abs(lt['final_error'][k]), digits)} / {_fmt(abs(ch['final_error'][k]), digits)} |")
-    L += ["", "## The paper's claims, checked on this run", "", *_claims_table(results),
-          "", "## Trials", "", *_trials_table(results)]
+        L.append(
+            f"| Fig. 8 (IV-D) | final error {name} ({unit}), with / without the light step | "
+            f"unaffected | {_fmt(abs(lt['final_error'][k]), digits)} / {_fmt(abs(ch['final_error'][k]), digits)} |"
+        )
+    L += [
+        "",
+        "## The paper's claims, checked on this run",
+        "",
+        *_claims_table(results),
+        "",
+        "## Trials",
+        "",
+        *_trials_table(results),
+    ]
     p = results["parameters"]
-    L += ["", "## Parameters", "",
-          f"- seed {results['seed']}, quick mode: {'yes' if results['quick'] else 'no'}, "
-          f"iteration cap {p['max_iterations']}",
-          f"- Fig. 3 sweep: z from {Z_SWEEP_MM[0]} to {Z_SWEEP_MM[1]} mm in {Z_SWEEP_MM[2] * 1e3:.0f} µm steps, "
-          f"{len(g['z_um'])} images, noise scale {p['noise']}",
-          f"- image {p['image_px'][0]}x{p['image_px'][1]} px, interaction matrix at the {p['interaction']} image, "
-          f"light compensation {'on' if p['light_compensation'] else 'off'}, desired image averaged over "
-          f"{p['desired_frames']} frames",
-          "- gains: " + ", ".join(f"{k} = {v:g}" for k, v in p["gains"].items()),
-          "- stop rule: " + ", ".join(f"{k} = {v}" for k, v in p["stop"].items()),
-          f"- light test: {', '.join(f'level {lv} at iteration {it}' for it, lv in tr['light-hybrid']['light_steps'])}",
-          "- per-trial configurations are in `results.json` under `configs`.", ""]
+    L += [
+        "",
+        "## Parameters",
+        "",
+        f"- seed {results['seed']}, quick mode: {'yes' if results['quick'] else 'no'}, "
+        f"iteration cap {p['max_iterations']}",
+        f"- Fig. 3 sweep: z from {Z_SWEEP_MM[0]} to {Z_SWEEP_MM[1]} mm in {Z_SWEEP_MM[2] * 1e3:.0f} µm steps, "
+        f"{len(g['z_um'])} images, noise scale {p['noise']}",
+        f"- image {p['image_px'][0]}x{p['image_px'][1]} px, interaction matrix at the {p['interaction']} image, "
+        f"light compensation {'on' if p['light_compensation'] else 'off'}, desired image averaged over "
+        f"{p['desired_frames']} frames",
+        "- gains: " + ", ".join(f"{k} = {v:g}" for k, v in p["gains"].items()),
+        "- stop rule: " + ", ".join(f"{k} = {v}" for k, v in p["stop"].items()),
+        f"- light test: {', '.join(f'level {lv} at iteration {it}' for it, lv in tr['light-hybrid']['light_steps'])}",
+        "- per-trial configurations are in `results.json` under `configs`.",
+        "",
+    ]
     path.write_text("\n".join(L), encoding="utf-8")
 
 
@@ -482,8 +600,10 @@ def _trials_table(results: dict) -> list[str]:
     """Every trial's start and full stop reason, as markdown table lines."""
     L = ["| Trial | Reproduces | Start offset (µm, µm, µm, °, °, °) | Stop |", "|---|---|---|---|"]
     for key, t in results["trials"].items():
-        L.append(f"| {key} | {t['what']} | {', '.join(f'{v:g}' for v in t['start_offset_um_deg'])} | "
-                 f"{_cell(t['stop_reason'])} ({t['iterations']} iterations) |")
+        L.append(
+            f"| {key} | {t['what']} | {', '.join(f'{v:g}' for v in t['start_offset_um_deg'])} | "
+            f"{_cell(t['stop_reason'])} ({t['iterations']} iterations) |"
+        )
     return L
 
 
@@ -524,39 +644,69 @@ def results_table(results: dict) -> str:
     hh, hi, lt = tr["heavy-blur-hybrid"], tr["heavy-blur-intensity"], tr["light-hybrid"]
     z = lambda t: f"z {_fmt(abs(t['final_error']['z_um']), 3)} µm"  # noqa: E731
     rows = [
-        ("B: paper-6dof, hybrid", _pose_text(PAPER_IVB_ERROR, exact=True), f"{_outcome(b)}: {_pose_text(b['final_error'])}"),
+        (
+            "B: paper-6dof, hybrid",
+            _pose_text(PAPER_IVB_ERROR, exact=True),
+            f"{_outcome(b)}: {_pose_text(b['final_error'])}",
+        ),
         ("C: paper-compare, hybrid", f"z {PAPER_IVC_Z_UM['hybrid']:g} µm", f"{_outcome(ch)}: {z(ch)}"),
-        ("C: paper-compare, intensity-only", f"z {PAPER_IVC_Z_UM['intensity']:g} µm, in more iterations",
-         f"{_outcome(ci)}: {z(ci)}"),
+        (
+            "C: paper-compare, intensity-only",
+            f"z {PAPER_IVC_Z_UM['intensity']:g} µm, in more iterations",
+            f"{_outcome(ci)}: {z(ci)}",
+        ),
         ("C (end): 2.8 mm off focus, hybrid", "converges", f"{_outcome(hh)}: {z(hh)}"),
         ("C (end): 2.8 mm off focus, intensity-only", "does not converge", f"{_outcome(hi)}"),
-        (f"D: paper-light, {_light_text(lt)}", "convergence and accuracy unaffected",
-         f"{_outcome(lt)}: {_pose_text(lt['final_error'])}"),
-        ("Fig. 3: G per pixel against z", "one peak, at focus",
-         f"{g['peaks']} peak(s), the maximum at z = {g['max_z_um']:.0f} µm "
-         f"(grid step {Z_SWEEP_MM[2] * 1e3:.0f} µm)"),
+        (
+            f"D: paper-light, {_light_text(lt)}",
+            "convergence and accuracy unaffected",
+            f"{_outcome(lt)}: {_pose_text(lt['final_error'])}",
+        ),
+        (
+            "Fig. 3: G per pixel against z",
+            "one peak, at focus",
+            f"{g['peaks']} peak(s), the maximum at z = {g['max_z_um']:.0f} µm (grid step {Z_SWEEP_MM[2] * 1e3:.0f} µm)",
+        ),
     ]
     L = ["| paper, Sec. IV | paper's result | this run |", "| --- | --- | --- |"]
     L += [f"| {a} | {p} | {o} |" for a, p, o in rows]
     claims = results["claims"]
     failing = [f"{c['where']}, {c['claim']}" for c in claims if not c["holds"]]
-    L += ["", f"{sum(c['holds'] for c in claims)} of {len(claims)} of the paper's claims hold on this run"
-          + (f"; not: {'; '.join(failing)}" if failing else "") + ". "
-          f"Seed {results['seed']}{', quick mode' if results['quick'] else ''}, iteration cap "
-          f"{results['parameters']['max_iterations']}; final errors are the simulator's true pose errors. "
-          f"Generated by `{results['command']}`."]
+    L += [
+        "",
+        f"{sum(c['holds'] for c in claims)} of {len(claims)} of the paper's claims hold on this run"
+        + (f"; not: {'; '.join(failing)}" if failing else "")
+        + ". "
+        f"Seed {results['seed']}{', quick mode' if results['quick'] else ''}, iteration cap "
+        f"{results['parameters']['max_iterations']}; final errors are the simulator's true pose errors. "
+        f"Generated by `{results['command']}`.",
+    ]
     return "\n".join(L)
 
 
 def results_page(results: dict) -> str:
     """docs/results.md: the results table, the claims with their evidence, and every trial's stop."""
-    return "\n".join(["# Results", "",
-                      "Generated by `hvslab reproduce --update-docs` (the README's results block is the same "
-                      "table); do not edit by hand. The trials table below says what each trial reproduces, "
-                      "[method.md](method.md) how the law works; `hvslab reproduce --out DIR` also draws the "
-                      "paper's figures.", "",
-                      results_table(results), "", "## The paper's claims, checked on this run", "",
-                      *_claims_table(results), "", "## Trials", "", *_trials_table(results), ""])
+    return "\n".join(
+        [
+            "# Results",
+            "",
+            "Generated by `hvslab reproduce --update-docs` (the README's results block is the same "
+            "table); do not edit by hand. The trials table below says what each trial reproduces, "
+            "[method.md](method.md) how the law works; `hvslab reproduce --out DIR` also draws the "
+            "paper's figures.",
+            "",
+            results_table(results),
+            "",
+            "## The paper's claims, checked on this run",
+            "",
+            *_claims_table(results),
+            "",
+            "## Trials",
+            "",
+            *_trials_table(results),
+            "",
+        ]
+    )
 
 
 def _write_records_csv(path: Path, t: TrialResult) -> None:
@@ -573,8 +723,9 @@ def _write_records_csv(path: Path, t: TrialResult) -> None:
 # -- driver ---------------------------------------------------------------------------------
 
 
-def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress: bool = True,
-              command: str | None = None) -> dict:
+def reproduce(
+    out_dir: Path | str, seed: int = 0, quick: bool = False, progress: bool = True, command: str | None = None
+) -> dict:
     """Run every experiment of Section IV, write the figures, report.md and results.json."""
     from tqdm import tqdm
 
@@ -597,8 +748,9 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
         trials: dict[str, TrialResult] = {}
         for run in runs:
             bar.set_postfix_str(run.key)
-            trials[run.key] = run_trial(run, die, on_iteration=lambda rec: bar.set_postfix_str(
-                f"{run.key} it {rec.iteration}", refresh=False))
+            trials[run.key] = run_trial(
+                run, die, on_iteration=lambda rec: bar.set_postfix_str(f"{run.key} it {rec.iteration}", refresh=False)
+            )
             bar.update()
     finally:
         bar.close()
@@ -610,8 +762,9 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
         "quick": bool(quick),
         "parameters": {**_config_params(runs[0].config), "max_iterations": runs[0].config.max_iterations},
         "fig3": {"z_um": [float(z / UM) for z in z_m], "G_per_pixel": [float(v) for v in G], **analysis},
-        "trials": {k: {**_trial_numbers(t), "light_steps": [list(s) for s in t.config.light_steps]}
-                   for k, t in trials.items()},
+        "trials": {
+            k: {**_trial_numbers(t), "light_steps": [list(s) for s in t.config.light_steps]} for k, t in trials.items()
+        },
         "configs": {k: _config_params(t.config) for k, t in trials.items()},
     }
     results["claims"] = evaluate_claims(results)
@@ -626,19 +779,33 @@ def reproduce(out_dir: Path | str, seed: int = 0, quick: bool = False, progress:
     fig3(out / "fig3_gradient_vs_z.png", z_m, G, analysis)
     fig4(out / "fig4_hybrid_6dof.png", trials["paper-6dof"])
     fig5(out / "fig5_error_images.png", trials["paper-6dof"])
-    fig_velocities(out / "fig6_intensity_velocities.png", trials["compare-intensity"],
-                   "Fig. 6: intensity-only visual servoing, stage velocities")
-    fig_velocities(out / "fig7_hybrid_velocities.png", trials["compare-hybrid"],
-                   "Fig. 7: hybrid visual servoing, stage velocities")
+    fig_velocities(
+        out / "fig6_intensity_velocities.png",
+        trials["compare-intensity"],
+        "Fig. 6: intensity-only visual servoing, stage velocities",
+    )
+    fig_velocities(
+        out / "fig7_hybrid_velocities.png", trials["compare-hybrid"], "Fig. 7: hybrid visual servoing, stage velocities"
+    )
     light_it = trials["light-hybrid"].config.light_steps[0][0] if trials["light-hybrid"].config.light_steps else None
-    fig_velocities(out / "fig8_light_change_velocities.png", trials["light-hybrid"],
-                   "Fig. 8: hybrid visual servoing with a light change, stage velocities", light_it)
+    fig_velocities(
+        out / "fig8_light_change_velocities.png",
+        trials["light-hybrid"],
+        "Fig. 8: hybrid visual servoing with a light change, stage velocities",
+        light_it,
+    )
     fig_heavy_blur(out / "figS1_heavy_blur.png", trials["heavy-blur-intensity"], trials["heavy-blur-hybrid"])
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
     write_report(out / "report.md", results)
     return results
 
 
-FIGURES = ("fig3_gradient_vs_z.png", "fig4_hybrid_6dof.png", "fig5_error_images.png",
-           "fig6_intensity_velocities.png", "fig7_hybrid_velocities.png", "fig8_light_change_velocities.png",
-           "figS1_heavy_blur.png")
+FIGURES = (
+    "fig3_gradient_vs_z.png",
+    "fig4_hybrid_6dof.png",
+    "fig5_error_images.png",
+    "fig6_intensity_velocities.png",
+    "fig7_hybrid_velocities.png",
+    "fig8_light_change_velocities.png",
+    "figS1_heavy_blur.png",
+)

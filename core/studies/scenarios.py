@@ -29,13 +29,23 @@ class Scenario:
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
-        Scenario("paper-6dof", "Sec. IV-B: start 500 µm x, 1 mm y, 2 mm z, 0.1° rx, 2° rz from the in-focus home",
-                 (500 * UM, 1000 * UM, 2000 * UM, 0.1 * DEG, 0.0, 2.0 * DEG)),
-        Scenario("paper-compare", "Sec. IV-C: start 2 mm z, 2° rz; run with either method",
-                 (0.0, 0.0, 2000 * UM, 0.0, 0.0, 2.0 * DEG)),
+        Scenario(
+            "paper-6dof",
+            "Sec. IV-B: start 500 µm x, 1 mm y, 2 mm z, 0.1° rx, 2° rz from the in-focus home",
+            (500 * UM, 1000 * UM, 2000 * UM, 0.1 * DEG, 0.0, 2.0 * DEG),
+        ),
+        Scenario(
+            "paper-compare",
+            "Sec. IV-C: start 2 mm z, 2° rz; run with either method",
+            (0.0, 0.0, 2000 * UM, 0.0, 0.0, 2.0 * DEG),
+        ),
         # The light change at iteration 8 is the paper's (Sec. IV-D); its level 1.5 is an assumption.
-        Scenario("paper-light", "Sec. IV-D: as paper-compare with a sudden light change at iteration 8",
-                 (0.0, 0.0, 2000 * UM, 0.0, 0.0, 2.0 * DEG), ((8, 1.5),)),
+        Scenario(
+            "paper-light",
+            "Sec. IV-D: as paper-compare with a sudden light change at iteration 8",
+            (0.0, 0.0, 2000 * UM, 0.0, 0.0, 2.0 * DEG),
+            ((8, 1.5),),
+        ),
     )
 }
 
@@ -57,8 +67,9 @@ def offsets_from_um_deg(values) -> tuple[float, ...]:
     return tuple(v * POSE_UNITS)
 
 
-def z_sweep(microscope: SimulatedMicroscope, z_from_m: float = -2.3e-3, z_to_m: float = 2.1e-3,
-            step_m: float = 40e-6) -> tuple[np.ndarray, np.ndarray]:
+def z_sweep(
+    microscope: SimulatedMicroscope, z_from_m: float = -2.3e-3, z_to_m: float = 2.1e-3, step_m: float = 40e-6
+) -> tuple[np.ndarray, np.ndarray]:
     """Fig. 3: G per pixel of the raw image at stage z from ``z_from_m`` to ``z_to_m``.
 
     The defaults are the paper's sweep: -2.3 mm to 2.1 mm in 40 µm steps (Sec. IV-B).

@@ -41,9 +41,9 @@ import sys
 import tempfile
 import time
 import zlib
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -57,8 +57,21 @@ from core.units import POSE_UNITS
 UNITS = ("um", "um", "um", "deg", "deg", "deg")
 START_COLUMNS = tuple(f"start_{a}_{u}" for a, u in zip(AXES, UNITS))
 ERROR_COLUMNS = tuple(f"err_{a}_{u}" for a, u in zip(AXES, UNITS))
-RECORD_COLUMNS = ("trial_id", "box", "start_index", "method", "seed", "spec_hash", *START_COLUMNS,
-                  "converged", "iterations", "stop_reason", *ERROR_COLUMNS, "elapsed_s", "cpu_s")
+RECORD_COLUMNS = (
+    "trial_id",
+    "box",
+    "start_index",
+    "method",
+    "seed",
+    "spec_hash",
+    *START_COLUMNS,
+    "converged",
+    "iterations",
+    "stop_reason",
+    *ERROR_COLUMNS,
+    "elapsed_s",
+    "cpu_s",
+)
 """One record per trial; every column but the timings is a deterministic function of the spec."""
 TIMING_COLUMNS = ("elapsed_s", "cpu_s")
 """Wall-clock and CPU seconds of the trial on its worker: they differ between runs."""
@@ -73,8 +86,12 @@ DEFAULT_MAX_ITERATIONS = 300
 SUCCESS_UM, SUCCESS_DEG = 5.0, 0.05
 """A trial succeeds when it converged and its final true error is within these on every axis
 (assumption: tolerances of this project, not the paper's)."""
-ENV_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                  "NUMEXPR_NUM_THREADS": "1"}
+ENV_ONE_THREAD = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
 
 
 # -- boxes and trial specs ------------------------------------------------------------------
@@ -96,8 +113,9 @@ class Box:
         return ", ".join(parts)
 
 
-def make_box(name: str, half_um_deg: Iterable[float], desired: Iterable[float] = (0.0,) * 6,
-             limits: StageLimits = StageLimits()) -> Box:
+def make_box(
+    name: str, half_um_deg: Iterable[float], desired: Iterable[float] = (0.0,) * 6, limits: StageLimits = StageLimits()
+) -> Box:
     """A symmetric box of half-widths (µm, µm, µm, °, °, °), clipped so start poses stay in the travel."""
     half = np.asarray(list(half_um_deg), float)
     if half.shape != (6,) or not np.all(np.isfinite(half)) or np.any(half < 0):
@@ -116,8 +134,10 @@ def make_box(name: str, half_um_deg: Iterable[float], desired: Iterable[float] =
 def default_boxes(desired: Iterable[float] = (0.0,) * 6) -> list[Box]:
     """The paper's start box and the same box doubled, clipped to the stage's travel."""
     desired = tuple(desired)
-    return [make_box("paper", PAPER_BOX_UM_DEG, desired),
-            make_box("doubled", [2 * v for v in PAPER_BOX_UM_DEG], desired)]
+    return [
+        make_box("paper", PAPER_BOX_UM_DEG, desired),
+        make_box("doubled", [2 * v for v in PAPER_BOX_UM_DEG], desired),
+    ]
 
 
 def parse_box(text: str, desired: Iterable[float] = (0.0,) * 6) -> Box:
@@ -150,8 +170,13 @@ class TrialSpec:
 
     @property
     def spec_hash(self) -> str:
-        payload = {"trial_id": self.trial_id, "box": self.box, "start_index": self.start_index,
-                   "config": asdict(self.config), "die": asdict(self.die)}
+        payload = {
+            "trial_id": self.trial_id,
+            "box": self.box,
+            "start_index": self.start_index,
+            "config": asdict(self.config),
+            "die": asdict(self.die),
+        }
         text = json.dumps(payload, sort_keys=True, default=repr, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
@@ -164,10 +189,19 @@ def draw_start(box: Box, sweep_seed: int, index: int) -> tuple[tuple[float, ...]
     return tuple(float(v) for v in offset), int(rng.integers(0, 2**31 - 1))
 
 
-def make_specs(n: int, boxes: Iterable[Box] | None = None, methods: Iterable[str] = METHODS, seed: int = 0,
-               max_iterations: int = DEFAULT_MAX_ITERATIONS, desired: Iterable[float] = (0.0,) * 6,
-               noise: float = 1.0, width_px: int = 659, height_px: int = 494,
-               die: DieSpec = DieSpec(), **config_overrides) -> list[TrialSpec]:
+def make_specs(
+    n: int,
+    boxes: Iterable[Box] | None = None,
+    methods: Iterable[str] = METHODS,
+    seed: int = 0,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    desired: Iterable[float] = (0.0,) * 6,
+    noise: float = 1.0,
+    width_px: int = 659,
+    height_px: int = 494,
+    die: DieSpec = DieSpec(),
+    **config_overrides,
+) -> list[TrialSpec]:
     """``n`` starts per box, each run with every method (same start and noise seed per method)."""
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"--n must be a whole number >= 1, not {n!r}")
@@ -185,9 +219,18 @@ def make_specs(n: int, boxes: Iterable[Box] | None = None, methods: Iterable[str
         for j in range(int(n)):
             offset, trial_seed = draw_start(box, seed, j)
             for method in methods:
-                cfg = TrialConfig(desired=desired, start_offset=offset, method=method, noise=noise, seed=trial_seed,
-                                  max_iterations=max_iterations, width_px=width_px, height_px=height_px,
-                                  scenario=f"sweep-{box.name}", **config_overrides)
+                cfg = TrialConfig(
+                    desired=desired,
+                    start_offset=offset,
+                    method=method,
+                    noise=noise,
+                    seed=trial_seed,
+                    max_iterations=max_iterations,
+                    width_px=width_px,
+                    height_px=height_px,
+                    scenario=f"sweep-{box.name}",
+                    **config_overrides,
+                )
                 specs.append(TrialSpec(f"{box.name}-{j:05d}-{method}", box.name, j, cfg, die))
     return specs
 
@@ -221,21 +264,35 @@ def run_trial(spec: TrialSpec) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     cfg = spec.config
     start = np.asarray(cfg.start_offset) / POSE_UNITS
-    rec = {"trial_id": spec.trial_id, "box": spec.box, "start_index": int(spec.start_index), "method": cfg.method,
-           "seed": int(cfg.seed), "spec_hash": spec.spec_hash,
-           **{c: float(v) for c, v in zip(START_COLUMNS, start)}}
+    rec = {
+        "trial_id": spec.trial_id,
+        "box": spec.box,
+        "start_index": int(spec.start_index),
+        "method": cfg.method,
+        "seed": int(cfg.seed),
+        "spec_hash": spec.spec_hash,
+        **{c: float(v) for c, v in zip(START_COLUMNS, start)},
+    }
     try:
         runner = ServoRunner(cfg, procedural_die(spec.die), one_core=_THREADS_LIMITED)
     except UnreachablePose as exc:
-        rec.update(converged=False, iterations=0, stop_reason=f"start unreachable: {exc}",
-                   **{c: math.nan for c in ERROR_COLUMNS})
+        rec.update(
+            converged=False,
+            iterations=0,
+            stop_reason=f"start unreachable: {exc}",
+            **dict.fromkeys(ERROR_COLUMNS, math.nan),
+        )
     else:
         for _ in runner.run():
             pass
         s = runner.summary()
         err = s["final_error"]
-        rec.update(converged=bool(s["converged"]), iterations=int(s["iterations"]), stop_reason=str(s["stop_reason"]),
-                   **{c: float(err[k]) for c, k in zip(ERROR_COLUMNS, ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg"))})
+        rec.update(
+            converged=bool(s["converged"]),
+            iterations=int(s["iterations"]),
+            stop_reason=str(s["stop_reason"]),
+            **{c: float(err[k]) for c, k in zip(ERROR_COLUMNS, ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg"))},
+        )
     rec["elapsed_s"] = time.perf_counter() - t0
     rec["cpu_s"] = time.process_time() - c0
     return rec
@@ -245,8 +302,11 @@ def is_success(rec: dict, tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_D
     if not rec["converged"]:
         return False
     e = [rec[c] for c in ERROR_COLUMNS]
-    return (all(math.isfinite(v) for v in e) and max(abs(v) for v in e[:3]) <= tol_um
-            and max(abs(v) for v in e[3:]) <= tol_deg)
+    return (
+        all(math.isfinite(v) for v in e)
+        and max(abs(v) for v in e[:3]) <= tol_um
+        and max(abs(v) for v in e[3:]) <= tol_deg
+    )
 
 
 # -- durable storage ------------------------------------------------------------------------
@@ -344,11 +404,19 @@ def local_cluster(workers: int) -> Iterator:
     # image-sized temporary is mmapped and page-faulted anew, which slows trials. Unset it.
     env = {**ENV_ONE_THREAD, "MALLOC_TRIM_THRESHOLD_": None}
     with dask.config.set({"distributed.nanny.pre-spawn-environ": env}):
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
-                          # no dashboard; the scheduler's always-on HTTP endpoint on loopback, any free port
-                          scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                          env=ENV_ONE_THREAD, silence_logs=logging.ERROR) as cluster:
+        with LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            scheduler_port=0,
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            # no dashboard; the scheduler's always-on HTTP endpoint on loopback, any free port
+            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+            env=ENV_ONE_THREAD,
+            silence_logs=logging.ERROR,
+        ) as cluster:
             with Client(cluster) as client:
                 yield client
 
@@ -381,19 +449,36 @@ class SweepResult:
 
     def report(self, *companions: Path) -> str:
         """One line: how many trials ran, how long, and the files written."""
-        return (f"ran {self.ran} trials ({self.skipped} already done) in {self.elapsed_s:.0f} s; "
-                f"wrote {', '.join([str(self.out), *(c.name for c in companions)])}")
+        return (
+            f"ran {self.ran} trials ({self.skipped} already done) in {self.elapsed_s:.0f} s; "
+            f"wrote {', '.join([str(self.out), *(c.name for c in companions)])}"
+        )
 
 
 def sweep_metadata(specs: list[TrialSpec], tol_um: float, tol_deg: float) -> dict:
-    return {"trials": len(specs), "success_um": tol_um, "success_deg": tol_deg,
-            "boxes": sorted({s.box for s in specs}), "methods": sorted({s.config.method for s in specs})}
+    return {
+        "trials": len(specs),
+        "success_um": tol_um,
+        "success_deg": tol_deg,
+        "boxes": sorted({s.box for s in specs}),
+        "methods": sorted({s.config.method for s in specs}),
+    }
 
 
-def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, workers: int | None = None,
-              scheduler: str | None = None, client=None, progress: bool = True,
-              on_result: Callable[[dict], None] | None = None, tol_um: float = SUCCESS_UM,
-              tol_deg: float = SUCCESS_DEG, connect_timeout_s: float = 20.0) -> SweepResult:
+def run_sweep(
+    specs: list[TrialSpec],
+    out: Path | str,
+    *,
+    resume: bool = False,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client=None,
+    progress: bool = True,
+    on_result: Callable[[dict], None] | None = None,
+    tol_um: float = SUCCESS_UM,
+    tol_deg: float = SUCCESS_DEG,
+    connect_timeout_s: float = 20.0,
+) -> SweepResult:
     """Run ``specs`` (skipping the done ones with ``resume``), each result saved at once; then consolidate.
 
     Execution: ``client`` if given, else ``scheduler`` (address of an existing Dask cluster), else a
@@ -433,8 +518,15 @@ def run_sweep(specs: list[TrialSpec], out: Path | str, *, resume: bool = False, 
             p.unlink()
     todo = [s for s in specs if s.trial_id not in done]
     t0 = time.perf_counter()
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="sweep", unit="trial",
-               disable=not progress, file=sys.stderr, smoothing=0.05)
+    bar = tqdm(
+        total=len(specs),
+        initial=len(specs) - len(todo),
+        desc="sweep",
+        unit="trial",
+        disable=not progress,
+        file=sys.stderr,
+        smoothing=0.05,
+    )
 
     converged = [sum(bool(r["converged"]) for r in done.values())]
 
@@ -509,8 +601,11 @@ def failure_kind(stop_reason: str) -> str:
 
 def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG) -> dict:
     """Per box and method: success rate (95% Wilson interval), iterations, final-error distribution."""
-    out: dict = {"success_definition": f"converged and |error| <= {tol_um:g} µm and <= {tol_deg:g}° on every axis",
-                 "groups": [], "paired": []}
+    out: dict = {
+        "success_definition": f"converged and |error| <= {tol_um:g} µm and <= {tol_deg:g}° on every axis",
+        "groups": [],
+        "paired": [],
+    }
     boxes = list(dict.fromkeys(r["box"] for r in records))
     methods = list(dict.fromkeys(r["method"] for r in records))
     for box in boxes:
@@ -522,14 +617,24 @@ def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = 
             its = np.array([r["iterations"] for r in ok], float)
             err = np.abs(np.array([[r[c] for c in ERROR_COLUMNS] for r in ok], float)).reshape(-1, 6)
             lo, hi = wilson_interval(len(ok), len(rs))
-            g = {"box": box, "method": m, "n": len(rs), "converged": sum(bool(r["converged"]) for r in rs),
-                 "success": len(ok), "success_rate": len(ok) / len(rs), "ci95": [lo, hi],
-                 "iterations_median": float(np.median(its)) if len(its) else math.nan,
-                 "iterations_p90": float(np.percentile(its, 90)) if len(its) else math.nan,
-                 "abs_error_median": {c: float(np.median(err[:, i])) if len(err) else math.nan
-                                      for i, c in enumerate(ERROR_COLUMNS)},
-                 "abs_error_p95": {c: float(np.percentile(err[:, i], 95)) if len(err) else math.nan
-                                   for i, c in enumerate(ERROR_COLUMNS)}}
+            g = {
+                "box": box,
+                "method": m,
+                "n": len(rs),
+                "converged": sum(bool(r["converged"]) for r in rs),
+                "success": len(ok),
+                "success_rate": len(ok) / len(rs),
+                "ci95": [lo, hi],
+                "iterations_median": float(np.median(its)) if len(its) else math.nan,
+                "iterations_p90": float(np.percentile(its, 90)) if len(its) else math.nan,
+                "abs_error_median": {
+                    c: float(np.median(err[:, i])) if len(err) else math.nan for i, c in enumerate(ERROR_COLUMNS)
+                },
+                "abs_error_p95": {
+                    c: float(np.percentile(err[:, i], 95)) if len(err) else math.nan
+                    for i, c in enumerate(ERROR_COLUMNS)
+                },
+            }
             reasons: dict[str, int] = {}
             for r in rs:
                 if not is_success(r, tol_um, tol_deg):
@@ -540,35 +645,60 @@ def summarize(records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = 
         if "hybrid" in methods and "intensity" in methods:
             by = {(r["start_index"], r["method"]): is_success(r, tol_um, tol_deg) for r in records if r["box"] == box}
             starts = sorted({j for j, _ in by})
-            pairs = [(by[(j, "hybrid")], by[(j, "intensity")]) for j in starts
-                     if (j, "hybrid") in by and (j, "intensity") in by]
-            out["paired"].append({"box": box, "starts": len(pairs), "both": sum(h and i for h, i in pairs),
-                                  "hybrid_only": sum(h and not i for h, i in pairs),
-                                  "intensity_only": sum(i and not h for h, i in pairs),
-                                  "neither": sum(not h and not i for h, i in pairs)})
+            pairs = [
+                (by[(j, "hybrid")], by[(j, "intensity")])
+                for j in starts
+                if (j, "hybrid") in by and (j, "intensity") in by
+            ]
+            out["paired"].append(
+                {
+                    "box": box,
+                    "starts": len(pairs),
+                    "both": sum(h and i for h, i in pairs),
+                    "hybrid_only": sum(h and not i for h, i in pairs),
+                    "intensity_only": sum(i and not h for h, i in pairs),
+                    "neither": sum(not h and not i for h, i in pairs),
+                }
+            )
     return out
 
 
 def format_summary(summary: dict) -> str:
-    lines = [f"success = {summary['success_definition']}",
-             f"{'box':<10} {'method':<10} {'n':>5} {'success':>8} {'95% CI':>15} {'conv.':>6} "
-             f"{'iter med/p90':>13}  median |error| x y z (µm), rx ry rz (°) of successes"]
+    lines = [
+        f"success = {summary['success_definition']}",
+        f"{'box':<10} {'method':<10} {'n':>5} {'success':>8} {'95% CI':>15} {'conv.':>6} "
+        f"{'iter med/p90':>13}  median |error| x y z (µm), rx ry rz (°) of successes",
+    ]
     for g in summary["groups"]:
         e = g["abs_error_median"]
-        errs = " ".join(f"{e[c]:.3f}" for c in ERROR_COLUMNS[:3]) + "  " + " ".join(f"{e[c]:.4f}" for c in ERROR_COLUMNS[3:])
-        lines.append(f"{g['box']:<10} {g['method']:<10} {g['n']:>5} {100 * g['success_rate']:>7.1f}% "
-                     f"[{100 * g['ci95'][0]:5.1f}, {100 * g['ci95'][1]:5.1f}] {g['converged']:>6} "
-                     f"{g['iterations_median']:>6.0f}/{g['iterations_p90']:<6.0f}  {errs}")
+        errs = (
+            " ".join(f"{e[c]:.3f}" for c in ERROR_COLUMNS[:3])
+            + "  "
+            + " ".join(f"{e[c]:.4f}" for c in ERROR_COLUMNS[3:])
+        )
+        lines.append(
+            f"{g['box']:<10} {g['method']:<10} {g['n']:>5} {100 * g['success_rate']:>7.1f}% "
+            f"[{100 * g['ci95'][0]:5.1f}, {100 * g['ci95'][1]:5.1f}] {g['converged']:>6} "
+            f"{g['iterations_median']:>6.0f}/{g['iterations_p90']:<6.0f}  {errs}"
+        )
         if g["failures"]:
             lines.append(" " * 22 + "failures: " + "; ".join(f"{k} ({v})" for k, v in g["failures"].items()))
     for p in summary["paired"]:
-        lines.append(f"paired starts in {p['box']}: both {p['both']}, hybrid only {p['hybrid_only']}, "
-                     f"intensity only {p['intensity_only']}, neither {p['neither']} (of {p['starts']})")
+        lines.append(
+            f"paired starts in {p['box']}: both {p['both']}, hybrid only {p['hybrid_only']}, "
+            f"intensity only {p['intensity_only']}, neither {p['neither']} (of {p['starts']})"
+        )
     return "\n".join(lines)
 
 
-def heatmap(path: Path, records: list[dict], tol_um: float = SUCCESS_UM, tol_deg: float = SUCCESS_DEG,
-            z_bins: int = 12, xy_bins: int = 8) -> None:
+def heatmap(
+    path: Path,
+    records: list[dict],
+    tol_um: float = SUCCESS_UM,
+    tol_deg: float = SUCCESS_DEG,
+    z_bins: int = 12,
+    xy_bins: int = 8,
+) -> None:
     """Success rate against (z offset, xy offset), one panel per method, every box's trials pooled."""
     from matplotlib.figure import Figure
 
@@ -592,8 +722,14 @@ def heatmap(path: Path, records: list[dict], tol_um: float = SUCCESS_UM, tol_deg
             for i in range(z_bins):
                 for j in range(xy_bins):
                     if n[i, j]:
-                        ax.text(0.5 * (z_edges[i] + z_edges[i + 1]), 0.5 * (xy_edges[j] + xy_edges[j + 1]),
-                                f"{int(k[i, j])}/{int(n[i, j])}", ha="center", va="center", fontsize=6)
+                        ax.text(
+                            0.5 * (z_edges[i] + z_edges[i + 1]),
+                            0.5 * (xy_edges[j] + xy_edges[j + 1]),
+                            f"{int(k[i, j])}/{int(n[i, j])}",
+                            ha="center",
+                            va="center",
+                            fontsize=6,
+                        )
         pz, pxy = PAPER_BOX_UM_DEG[2] / 1e3, math.hypot(*PAPER_BOX_UM_DEG[:2])
         ax.plot([-pz, -pz, pz, pz], [0, pxy, pxy, 0], "k--", lw=1, label="extent of the paper's start box")
         total = int(sel.sum())
@@ -603,8 +739,11 @@ def heatmap(path: Path, records: list[dict], tol_um: float = SUCCESS_UM, tol_deg
     axes[0].set_ylabel("xy offset √(x²+y²) (µm)")
     if mesh is not None:
         fig.colorbar(mesh, ax=axes.tolist(), label="success rate")
-    fig.suptitle(f"Convergence domain: success against start offset ({len(records)} trials; "
-                 f"success = converged within {tol_um:g} µm, {tol_deg:g}°)", fontsize=10)
+    fig.suptitle(
+        f"Convergence domain: success against start offset ({len(records)} trials; "
+        f"success = converged within {tol_um:g} µm, {tol_deg:g}°)",
+        fontsize=10,
+    )
     fig.savefig(path)
 
 

@@ -121,9 +121,25 @@ class SetSpeed:
     """None: as fast as possible."""
 
 
-Command = Union[Start, Pause, StepOnce, Reset, SetMethod, SetGains, SetDesiredAxis, SetDesiredPose,
-                ChoosePreset, RandomStart, SetLight, LightStepNow, ScheduleLightStep, ClearLightSteps,
-                SetLightCompensation, SetNoise, SetSpeed]
+Command = Union[
+    Start,
+    Pause,
+    StepOnce,
+    Reset,
+    SetMethod,
+    SetGains,
+    SetDesiredAxis,
+    SetDesiredPose,
+    ChoosePreset,
+    RandomStart,
+    SetLight,
+    LightStepNow,
+    ScheduleLightStep,
+    ClearLightSteps,
+    SetLightCompensation,
+    SetNoise,
+    SetSpeed,
+]
 
 
 def finite(x: object) -> bool:

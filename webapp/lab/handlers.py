@@ -7,8 +7,9 @@ raises UnreachablePose, again before anything changes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -130,8 +131,9 @@ def _schedule_light_step(m: LabModel, cmd: c.ScheduleLightStep) -> None:
         raise ValueError("a light step needs an iteration >= 0")
     m.lighting.add_step(it, level)
     if it < m.runner.iteration:
-        m.notices.post("Light step scheduled", f"iteration {it} has passed in this trial; "
-                       "the step applies from the next Reset")
+        m.notices.post(
+            "Light step scheduled", f"iteration {it} has passed in this trial; the step applies from the next Reset"
+        )
 
 
 def _clear_light_steps(m: LabModel, cmd: c.ClearLightSteps) -> None:
@@ -139,9 +141,21 @@ def _clear_light_steps(m: LabModel, cmd: c.ClearLightSteps) -> None:
 
 
 _HANDLERS: dict[type, Callable[[LabModel, Any], None]] = {
-    c.Start: _start, c.Pause: _pause, c.StepOnce: _step_once, c.Reset: _reset, c.SetSpeed: _set_speed,
-    c.SetMethod: _set_method, c.SetGains: _set_gains, c.SetNoise: _set_noise,
-    c.SetLightCompensation: _set_light_compensation, c.ChoosePreset: _choose_preset, c.RandomStart: _random_start,
-    c.SetDesiredAxis: _set_desired_axis, c.SetDesiredPose: _set_desired_pose, c.SetLight: _set_light,
-    c.LightStepNow: _light_step_now, c.ScheduleLightStep: _schedule_light_step, c.ClearLightSteps: _clear_light_steps,
+    c.Start: _start,
+    c.Pause: _pause,
+    c.StepOnce: _step_once,
+    c.Reset: _reset,
+    c.SetSpeed: _set_speed,
+    c.SetMethod: _set_method,
+    c.SetGains: _set_gains,
+    c.SetNoise: _set_noise,
+    c.SetLightCompensation: _set_light_compensation,
+    c.ChoosePreset: _choose_preset,
+    c.RandomStart: _random_start,
+    c.SetDesiredAxis: _set_desired_axis,
+    c.SetDesiredPose: _set_desired_pose,
+    c.SetLight: _set_light,
+    c.LightStepNow: _light_step_now,
+    c.ScheduleLightStep: _schedule_light_step,
+    c.ClearLightSteps: _clear_light_steps,
 }

@@ -103,8 +103,11 @@ class LabModel:
         if r.done:
             self.running = False
             self.recorder.close("converged" if r.converged else "stopped", r.summary)
-            self.notices.post("Trial converged" if r.converged else "Trial stopped",
-                              f"iteration {r.iteration}: {r.stop_reason}", "info" if r.converged else "warning")
+            self.notices.post(
+                "Trial converged" if r.converged else "Trial stopped",
+                f"iteration {r.iteration}: {r.stop_reason}",
+                "info" if r.converged else "warning",
+            )
 
     def note(self, what: str, value) -> None:
         """A change made while the trial runs, in its saved records."""
@@ -117,18 +120,36 @@ class LabModel:
         r = self.runner
         self._version += 1
         return LabSnapshot(
-            version=self._version, trial_id=self.trial_id, iteration=r.iteration, running=self.running,
-            done=r.done, converged=r.converged, stop_reason=r.stop_reason, config=self.config,
-            gains=r.gains, light_level=self.lighting.level, noise=float(r.microscope.noise_scale),
-            iterations_per_s=self.pace.iterations_per_s, light_schedule=self.lighting.schedule,
+            version=self._version,
+            trial_id=self.trial_id,
+            iteration=r.iteration,
+            running=self.running,
+            done=r.done,
+            converged=r.converged,
+            stop_reason=r.stop_reason,
+            config=self.config,
+            gains=r.gains,
+            light_level=self.lighting.level,
+            noise=float(r.microscope.noise_scale),
+            iterations_per_s=self.pace.iterations_per_s,
+            light_schedule=self.lighting.schedule,
             pose=tuple(float(v) for v in r.stage.pose()),
             desired_pose=tuple(float(v) for v in self.config.desired),
-            desired_version=self.desired_version, desired_origin=self.desired_origin,
-            light_version=self.lighting.version, records=tuple(r.records),
-            record_times=tuple(self._record_times), live_image=r.last_image,
-            desired_image=r.desired_image, error_image=r.error_image(),
+            desired_version=self.desired_version,
+            desired_origin=self.desired_origin,
+            light_version=self.lighting.version,
+            records=tuple(r.records),
+            record_times=tuple(self._record_times),
+            live_image=r.last_image,
+            desired_image=r.desired_image,
+            error_image=r.error_image(),
             trajectory_camera=self._trail.update(r.trajectory, self.trial_id),
-            loop_rate_hz=self.pace.rate(), z_sweep=self.sweep, notices=self.notices.all(),
-            busy=self.busy, refining_since=r.refining_since, z_source=r.z_source, xy_source=r.xy_source,
+            loop_rate_hz=self.pace.rate(),
+            z_sweep=self.sweep,
+            notices=self.notices.all(),
+            busy=self.busy,
+            refining_since=r.refining_since,
+            z_source=r.z_source,
+            xy_source=r.xy_source,
             residual_ratio=r.residual_ratio,
         )

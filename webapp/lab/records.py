@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from core.records import TrialJournal
 from core.servo.config import TrialConfig
@@ -36,8 +36,9 @@ class TrialRecorder:
         self._notices = notices
         self._journal: TrialJournal | None = None
 
-    def append(self, rec: IterationRecord, config: TrialConfig, trial_id: int,
-               light_steps: tuple[tuple[int, float], ...]) -> None:
+    def append(
+        self, rec: IterationRecord, config: TrialConfig, trial_id: int, light_steps: tuple[tuple[int, float], ...]
+    ) -> None:
         """Save one iteration of trial ``trial_id`` (run with ``config`` and ``light_steps``)."""
         if self.folder is None:
             return
@@ -71,5 +72,8 @@ class TrialRecorder:
     def _stop(self, exc: OSError) -> None:
         self._journal = None
         self.folder = None
-        self._notices.post("Records not saved", f"{exc}; from now on this session keeps them in memory only "
-                           "(Download CSV still works)", "error")
+        self._notices.post(
+            "Records not saved",
+            f"{exc}; from now on this session keeps them in memory only (Download CSV still works)",
+            "error",
+        )

@@ -13,8 +13,7 @@ from webapp.lab.commands import Method
 class RandomStartBox:
     """Half-widths (m, rad) of the box a "random start" offset is drawn from."""
 
-    half_widths: tuple[float, ...] = (800e-6, 800e-6, 2000e-6, math.radians(0.5), math.radians(0.5),
-                                      math.radians(3.0))
+    half_widths: tuple[float, ...] = (800e-6, 800e-6, 2000e-6, math.radians(0.5), math.radians(0.5), math.radians(3.0))
     attempts: int = 100
 
 

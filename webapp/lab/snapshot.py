@@ -40,8 +40,16 @@ class LabStatics:
     def of(cls, runner: ServoRunner) -> LabStatics:
         m, stage = runner.microscope, runner.stage
         o = m.config.optics
-        return cls(stage.geometry, stage.limits, m.T_Fc.copy(), m.T_PD.copy(), m.die, (o.width_px, o.height_px),
-                   o.pixel_m, o.projection_distance_m)
+        return cls(
+            stage.geometry,
+            stage.limits,
+            m.T_Fc.copy(),
+            m.T_PD.copy(),
+            m.die,
+            (o.width_px, o.height_px),
+            o.pixel_m,
+            o.projection_distance_m,
+        )
 
 
 @dataclass(frozen=True)

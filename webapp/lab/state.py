@@ -13,7 +13,7 @@ import math
 import queue
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from core.hardware.sample import Die
 from core.hardware.stage import UnreachablePose
@@ -80,8 +80,10 @@ class LabState:
             while not predicate(self._snapshot):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise TimeoutError(f"lab state did not reach the expected condition in {timeout:g} s "
-                                       f"(iteration {self._snapshot.iteration}, stop: {self._snapshot.stop_reason})")
+                    raise TimeoutError(
+                        f"lab state did not reach the expected condition in {timeout:g} s "
+                        f"(iteration {self._snapshot.iteration}, stop: {self._snapshot.stop_reason})"
+                    )
                 self._cond.wait(left)
             return self._snapshot
 

@@ -7,8 +7,8 @@ moved to the nearest acceptable pose towards it, with a notice.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,8 +18,9 @@ from core.trial import ServoRunner
 from webapp.lab.model import LabModel
 
 
-def pose_in_reach(requested: NDArray, anchor: NDArray, acceptable: Callable[[NDArray], tuple[bool, str]],
-                  limits, steps: int = 40) -> tuple[NDArray, str]:
+def pose_in_reach(
+    requested: NDArray, anchor: NDArray, acceptable: Callable[[NDArray], tuple[bool, str]], limits, steps: int = 40
+) -> tuple[NDArray, str]:
     """The requested pose, or the closest acceptable pose towards it from ``anchor``.
 
     First clipped to the travel box, then (if a leg or the view objects) bisected along the

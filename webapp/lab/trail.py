@@ -27,7 +27,7 @@ class Trail:
             grown[: self._n] = self._buf[: self._n]
             self._buf = grown
         if n > self._n:
-            self._buf[self._n:n] = np.asarray(points[self._n:n], float).reshape(-1, 3)
+            self._buf[self._n : n] = np.asarray(points[self._n : n], float).reshape(-1, 3)
             self._n = n
         view = self._buf[:n]
         view.flags.writeable = False

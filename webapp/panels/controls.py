@@ -18,11 +18,20 @@ from webapp.lab import commands as c
 from webapp.lab.snapshot import LabSnapshot
 from webapp.panels.widgets import Changes, NumberRange, Widgets
 
-POSE_RANGES = (NumberRange(-6000, 6000, 1), NumberRange(-6000, 6000, 1), NumberRange(-3000, 3000, 1),
-               NumberRange(-10, 10, 0.01), NumberRange(-10, 10, 0.01), NumberRange(-20, 20, 0.01))
+POSE_RANGES = (
+    NumberRange(-6000, 6000, 1),
+    NumberRange(-6000, 6000, 1),
+    NumberRange(-3000, 3000, 1),
+    NumberRange(-10, 10, 0.01),
+    NumberRange(-10, 10, 0.01),
+    NumberRange(-20, 20, 0.01),
+)
 _MAX_GAIN = 1.0 / Gains().dt_s  # a step may remove at most the whole estimated error
-GAIN_RANGES = {"lam": NumberRange(0, _MAX_GAIN, 0.5), "lam_z": NumberRange(0, _MAX_GAIN, 0.5),
-               "mu": NumberRange(0, 1, 0.001)}
+GAIN_RANGES = {
+    "lam": NumberRange(0, _MAX_GAIN, 0.5),
+    "lam_z": NumberRange(0, _MAX_GAIN, 0.5),
+    "mu": NumberRange(0, 1, 0.001),
+}
 LIGHT = NumberRange(c.LIGHT_RANGE[0], c.LIGHT_RANGE[1], 0.01)
 NOISE = NumberRange(c.NOISE_RANGE[0], c.NOISE_RANGE[1], 0.05)
 SPEED = NumberRange(c.SPEED_RANGE[0], c.SPEED_RANGE[1], 1)
@@ -40,8 +49,12 @@ class RunButtons:
         self.pause_button = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
         self.step_button = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
         self.reset_button = gui.add_button("Reset", icon=viser.Icon.REFRESH)
-        for b, cmd in ((self.start_button, c.Start), (self.pause_button, c.Pause), (self.step_button, c.StepOnce),
-                       (self.reset_button, c.Reset)):
+        for b, cmd in (
+            (self.start_button, c.Start),
+            (self.pause_button, c.Pause),
+            (self.step_button, c.StepOnce),
+            (self.reset_button, c.Reset),
+        ):
             widgets.button(b, cmd)
 
 
@@ -52,24 +65,39 @@ class TrialControls:
         self._widgets, self._shown = widgets, Changes()
         cfg = snap.config
         with gui.add_folder("Trial"):
-            self.method = gui.add_dropdown("Method", c.METHODS, initial_value=cfg.method,
-                                           hint="Hybrid (eqs. 27-28) or the intensity-only law of [10]; re-arms the trial")
+            self.method = gui.add_dropdown(
+                "Method",
+                c.METHODS,
+                initial_value=cfg.method,
+                hint="Hybrid (eqs. 27-28) or the intensity-only law of [10]; re-arms the trial",
+            )
             widgets.choice(self.method, c.METHODS, c.SetMethod)
             names = tuple(SCENARIOS)
-            self.preset = gui.add_dropdown("Start preset", names,
-                                           initial_value=cfg.scenario if cfg.scenario in names else names[0],
-                                           hint="; ".join(f"{s.name}: {s.description}" for s in SCENARIOS.values()))
+            self.preset = gui.add_dropdown(
+                "Start preset",
+                names,
+                initial_value=cfg.scenario if cfg.scenario in names else names[0],
+                hint="; ".join(f"{s.name}: {s.description}" for s in SCENARIOS.values()),
+            )
             widgets.choice(self.preset, names, c.ChoosePreset)
             self.random_start = gui.add_button("Random start", icon=viser.Icon.DICE_5)
             widgets.button(self.random_start, c.RandomStart)
-            self.noise = widgets.slider(gui, "Sensor noise", NOISE, snap.noise, c.SetNoise,
-                                        hint="1 = the camera's data sheet, 0 = noiseless")
+            self.noise = widgets.slider(
+                gui, "Sensor noise", NOISE, snap.noise, c.SetNoise, hint="1 = the camera's data sheet, 0 = noiseless"
+            )
             speed = snap.iterations_per_s
-            self.speed = widgets.slider(gui, "Speed cap (it/s)", SPEED, speed if speed is not None else 25.0,
-                                        lambda v: None if self.as_fast.value else c.SetSpeed(v))
+            self.speed = widgets.slider(
+                gui,
+                "Speed cap (it/s)",
+                SPEED,
+                speed if speed is not None else 25.0,
+                lambda v: None if self.as_fast.value else c.SetSpeed(v),
+            )
             self.as_fast = gui.add_checkbox("As fast as possible", speed is None)
-            widgets.on_update(self.as_fast, lambda e: widgets.post(
-                c.SetSpeed(None if bool(e.target.value) else float(self.speed.value))))
+            widgets.on_update(
+                self.as_fast,
+                lambda e: widgets.post(c.SetSpeed(None if bool(e.target.value) else float(self.speed.value))),
+            )
 
     def show(self, snap: LabSnapshot) -> None:
         if self._shown.new("method", snap.config.method):
@@ -80,12 +108,20 @@ class GainControls:
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, snap: LabSnapshot):
         g = snap.gains
         with gui.add_folder("Gains"):
-            self.lam = widgets.slider(gui, "λ", GAIN_RANGES["lam"], g.lam, lambda v: c.SetGains(lam=v),
-                                      hint="gain of eq. 5 (1/s)")
-            self.lam_z = widgets.slider(gui, "λ_z", GAIN_RANGES["lam_z"], g.lam_z, lambda v: c.SetGains(lam_z=v),
-                                        hint="gain of eq. 28 (1/s)")
-            self.mu = widgets.slider(gui, "μ", GAIN_RANGES["mu"], g.mu, lambda v: c.SetGains(mu=v),
-                                     hint="Levenberg-Marquardt damping of eq. 5")
+            self.lam = widgets.slider(
+                gui, "λ", GAIN_RANGES["lam"], g.lam, lambda v: c.SetGains(lam=v), hint="gain of eq. 5 (1/s)"
+            )
+            self.lam_z = widgets.slider(
+                gui, "λ_z", GAIN_RANGES["lam_z"], g.lam_z, lambda v: c.SetGains(lam_z=v), hint="gain of eq. 28 (1/s)"
+            )
+            self.mu = widgets.slider(
+                gui,
+                "μ",
+                GAIN_RANGES["mu"],
+                g.mu,
+                lambda v: c.SetGains(mu=v),
+                hint="Levenberg-Marquardt damping of eq. 5",
+            )
 
 
 class TargetControls:
@@ -95,9 +131,16 @@ class TargetControls:
         self._widgets, self._shown = widgets, Changes()
         with gui.add_folder("Target pose (desired)"):
             shown = np.asarray(snap.desired_pose) / POSE_UNITS
-            self.desired = [widgets.slider(gui, axis_label(i), POSE_RANGES[i], float(shown[i]),
-                                           lambda v, i=i: c.SetDesiredAxis(i, float(v * POSE_UNITS[i])))
-                            for i in range(6)]
+            self.desired = [
+                widgets.slider(
+                    gui,
+                    axis_label(i),
+                    POSE_RANGES[i],
+                    float(shown[i]),
+                    lambda v, i=i: c.SetDesiredAxis(i, float(v * POSE_UNITS[i])),
+                )
+                for i in range(6)
+            ]
 
     def show(self, snap: LabSnapshot) -> None:
         if self._shown.new("desired_version", snap.desired_version) and snap.desired_origin != "slider":
@@ -115,18 +158,23 @@ class LightingControls:
             self.step_level = widgets.slider(gui, "Step to level", LIGHT, 1.5, lambda v: None)
             self.light_step_now = gui.add_button("Light step now", icon=viser.Icon.BULB)
             widgets.button(self.light_step_now, lambda: c.LightStepNow(float(self.step_level.value)))
-            self.step_iteration = gui.add_number("Step at iteration", 8, min=int(STEP_ITERATION.lo),
-                                                 max=int(STEP_ITERATION.hi), step=1)
+            self.step_iteration = gui.add_number(
+                "Step at iteration", 8, min=int(STEP_ITERATION.lo), max=int(STEP_ITERATION.hi), step=1
+            )
             widgets.watch_number(self.step_iteration, STEP_ITERATION, lambda v: None)
             self.schedule_step = gui.add_button("Schedule step", icon=viser.Icon.CLOCK)
-            widgets.button(self.schedule_step,
-                           lambda: c.ScheduleLightStep(int(self.step_iteration.value), float(self.step_level.value)))
+            widgets.button(
+                self.schedule_step,
+                lambda: c.ScheduleLightStep(int(self.step_iteration.value), float(self.step_level.value)),
+            )
             self.clear_steps = gui.add_button("Clear steps", icon=viser.Icon.X)
             widgets.button(self.clear_steps, c.ClearLightSteps)
             self.compensation = gui.add_checkbox(
-                "Light compensation", snap.config.light_compensation,
+                "Light compensation",
+                snap.config.light_compensation,
                 hint="On: I and G rescaled by the mean grey ratio (beyond the paper). Off: the paper's raw "
-                     "e_I = I - I* and e_G = G - G* (eqs. 6, 18), which a light step biases. Re-arms the trial")
+                "e_I = I - I* and e_G = G - G* (eqs. 6, 18), which a light step biases. Re-arms the trial",
+            )
             widgets.toggle(self.compensation, c.SetLightCompensation)
 
     def show(self, snap: LabSnapshot) -> None:

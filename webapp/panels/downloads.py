@@ -22,8 +22,10 @@ class Downloads:
             folder = lab.settings.records_dir
             self.records_note = gui.add_markdown(
                 f"Every trial is also saved as it runs, in `{folder}` on the server (one CSV and one JSON per trial)."
-                if folder is not None else "This lab keeps its trials in memory only: download them here "
-                "(`hvslab serve` saves them as they run unless started with `--no-records`).")
+                if folder is not None
+                else "This lab keeps its trials in memory only: download them here "
+                "(`hvslab serve` saves them as they run unless started with `--no-records`)."
+            )
 
     def _send(self, event, name: str, data: bytes) -> None:
         clients = [event.client] if event.client is not None else list(self._server.get_clients().values())
@@ -37,5 +39,4 @@ class Downloads:
 
     def _send_png(self, event) -> None:
         snap = self._lab.snapshot()
-        self._send(event, f"hvslab-trial{snap.trial_id}-iter{snap.iteration}.png",
-                   images_png(snap, self._error_scale))
+        self._send(event, f"hvslab-trial{snap.trial_id}-iter{snap.iteration}.png", images_png(snap, self._error_scale))

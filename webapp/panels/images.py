@@ -64,8 +64,11 @@ def images_png(snap: LabSnapshot, scale: float) -> bytes:
     legend = error_legend(w, scale)
     pad = np.full_like(legend, 255)
     cols = [np.vstack([live, pad]), np.vstack([grey_rgb(snap.desired_image), pad]), np.vstack([err, legend])]
-    titles = (f"I (iteration {snap.iteration})", "I* (desired)",
-              "I - I* (light-compensated)" if snap.config.light_compensation else "I - I* (raw)")
+    titles = (
+        f"I (iteration {snap.iteration})",
+        "I* (desired)",
+        "I - I* (light-compensated)" if snap.config.light_compensation else "I - I* (raw)",
+    )
     framed = []
     for img, title in zip(cols, titles):
         band = np.full((28, w, 3), 255, np.uint8)
@@ -88,21 +91,30 @@ class ImagesPanel:
         self._legend = error_legend(w, self._error_scale)
         self._live: NDArray | None = None
         self._desired: NDArray | None = None
-        self.live_view = gui.add_image(self._view(blank if snap.live_image is None else grey_rgb(snap.live_image)),
-                                       label="Microscope image I", format="jpeg", jpeg_quality=q)
-        self.desired_view = gui.add_image(self._view(grey_rgb(snap.desired_image)), label="Desired image I*",
-                                          format="jpeg", jpeg_quality=q)
+        self.live_view = gui.add_image(
+            self._view(blank if snap.live_image is None else grey_rgb(snap.live_image)),
+            label="Microscope image I",
+            format="jpeg",
+            jpeg_quality=q,
+        )
+        self.desired_view = gui.add_image(
+            self._view(grey_rgb(snap.desired_image)), label="Desired image I*", format="jpeg", jpeg_quality=q
+        )
         self.error_view = gui.add_image(
-            self._view(np.vstack([blank, self._legend])), format="jpeg", jpeg_quality=q,
-            label=f"Error I − I* (±{self._error_scale:g} grey; light-compensated unless that is off)")
+            self._view(np.vstack([blank, self._legend])),
+            format="jpeg",
+            jpeg_quality=q,
+            label=f"Error I − I* (±{self._error_scale:g} grey; light-compensated unless that is off)",
+        )
 
     def show(self, snap: LabSnapshot) -> None:
         if snap.live_image is not None and snap.live_image is not self._live:
             self._live = snap.live_image
             self.live_view.image = self._view(grey_rgb(snap.live_image))
             if snap.error_image is not None:
-                self.error_view.image = self._view(np.vstack([error_rgb(snap.error_image, self._error_scale),
-                                                              self._legend]))
+                self.error_view.image = self._view(
+                    np.vstack([error_rgb(snap.error_image, self._error_scale), self._legend])
+                )
         if snap.desired_image is not self._desired:
             self._desired = snap.desired_image
             self.desired_view.image = self._view(grey_rgb(snap.desired_image))

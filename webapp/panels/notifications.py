@@ -12,14 +12,14 @@ from webapp.lab.snapshot import LabSnapshot
 _COLOURS: dict[str, Any] = {"info": "blue", "warning": "yellow", "error": "red"}
 
 
-def notify(server: viser.ViserServer, client: viser.ClientHandle | None, title: str, body: str,
-           level: Level = "info") -> None:
+def notify(
+    server: viser.ViserServer, client: viser.ClientHandle | None, title: str, body: str, level: Level = "info"
+) -> None:
     """Tell one browser (or every browser when ``client`` is None)."""
     targets = [client] if client is not None else list(server.get_clients().values())
     for c in targets:
         try:
-            c.add_notification(title, body, auto_close_seconds=8.0 if level != "info" else 5.0,
-                               color=_COLOURS[level])
+            c.add_notification(title, body, auto_close_seconds=8.0 if level != "info" else 5.0, color=_COLOURS[level])
         except Exception:  # a browser that just left
             pass
 

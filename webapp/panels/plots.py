@@ -25,14 +25,24 @@ def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[dict,
     out: list[dict] = [{"label": "iteration"}]
     for i, n in enumerate(names):
         rot = i >= 3
-        out.append({"label": f"{n} ({unit_r if rot else unit_t})", "stroke": _XYZ[i % 3], "width": 1.5,
-                    "scale": "r" if rot else "t", **({"dash": (6, 3)} if rot else {})})
+        out.append(
+            {
+                "label": f"{n} ({unit_r if rot else unit_t})",
+                "stroke": _XYZ[i % 3],
+                "width": 1.5,
+                "scale": "r" if rot else "t",
+                **({"dash": (6, 3)} if rot else {}),
+            }
+        )
     return tuple(out)
 
 
 def _two_axes(label_t: str, label_r: str) -> tuple[dict, ...]:
-    return ({"label": "iteration"}, {"scale": "t", "label": label_t, "size": 55},
-            {"scale": "r", "label": label_r, "side": 1, "grid": {"show": False}, "size": 45})
+    return (
+        {"label": "iteration"},
+        {"scale": "t", "label": label_t, "size": 55},
+        {"scale": "r", "label": label_r, "side": 1, "grid": {"show": False}, "size": 45},
+    )
 
 
 def _empty(n: int) -> tuple[NDArray[np.float64], ...]:
@@ -41,12 +51,25 @@ def _empty(n: int) -> tuple[NDArray[np.float64], ...]:
     return (np.zeros(1), *(np.full(1, np.nan) for _ in range(n - 1)))
 
 
-def _pose_plot(gui: viser.GuiApi, title: str, names: tuple[str, ...], units: tuple[str, str],
-               axis_labels: tuple[str, str], scale: dict, height: int) -> viser.GuiUplotHandle:
+def _pose_plot(
+    gui: viser.GuiApi,
+    title: str,
+    names: tuple[str, ...],
+    units: tuple[str, str],
+    axis_labels: tuple[str, str],
+    scale: dict,
+    height: int,
+) -> viser.GuiUplotHandle:
     """Six series, translations (solid, left axis) and rotations (dashed, right axis)."""
-    return gui.add_uplot(_empty(7), _six_series(*units, names), title=title,
-                         scales={**_X_LINEAR, "t": scale, "r": scale}, axes=_two_axes(*axis_labels), legend=_QUIET,
-                         height=height)
+    return gui.add_uplot(
+        _empty(7),
+        _six_series(*units, names),
+        title=title,
+        scales={**_X_LINEAR, "t": scale, "r": scale},
+        axes=_two_axes(*axis_labels),
+        legend=_QUIET,
+        height=height,
+    )
 
 
 class PlotsPanel:
@@ -56,38 +79,80 @@ class PlotsPanel:
         self._window = layout.plot_window
         h = layout.plot_height_px
         auto = {"auto": True}
-        gui.add_markdown("<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
-                         "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), "
-                         "dashed: rotation about it (right axis)")
-        self.velocity_plot = _pose_plot(gui, "Stage velocities (Fig. 4a)", ("vx", "vy", "vz", "wx", "wy", "wz"),
-                                        ("µm/s", "°/s"), ("µm/s", "°/s"), auto, h)
-        self.error_plot = _pose_plot(gui, "Pose error (Fig. 4b)", ("x", "y", "z", "rx", "ry", "rz"), ("µm", "°"),
-                                     ("µm", "°"), auto, h)
-        self.log_error_plot = _pose_plot(gui, "|Pose error|, log: the convergence",
-                                         ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|"), ("µm", "°"), ("|µm|", "|°|"),
-                                         _LOG, h)
+        gui.add_markdown(
+            "<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
+            "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), "
+            "dashed: rotation about it (right axis)"
+        )
+        self.velocity_plot = _pose_plot(
+            gui,
+            "Stage velocities (Fig. 4a)",
+            ("vx", "vy", "vz", "wx", "wy", "wz"),
+            ("µm/s", "°/s"),
+            ("µm/s", "°/s"),
+            auto,
+            h,
+        )
+        self.error_plot = _pose_plot(
+            gui, "Pose error (Fig. 4b)", ("x", "y", "z", "rx", "ry", "rz"), ("µm", "°"), ("µm", "°"), auto, h
+        )
+        self.log_error_plot = _pose_plot(
+            gui,
+            "|Pose error|, log: the convergence",
+            ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|"),
+            ("µm", "°"),
+            ("|µm|", "|°|"),
+            _LOG,
+            h,
+        )
         self.feature_plot = gui.add_uplot(
-            _empty(3), ({"label": "iteration"},
-                        {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
-                        {"label": "e_G/px (grey²/px²)", "stroke": "#ff7f0e", "width": 1.5, "scale": "eG"}),
-            title="e_I and e_G per pixel (Fig. 4c, log)", scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
-            axes=({"label": "iteration"}, {"scale": "eI", "label": "e_I/px", "size": 55},
-                  {"scale": "eG", "label": "e_G/px", "side": 1, "grid": {"show": False}, "size": 50}),
-            legend={"live": False}, height=h)
+            _empty(3),
+            (
+                {"label": "iteration"},
+                {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
+                {"label": "e_G/px (grey²/px²)", "stroke": "#ff7f0e", "width": 1.5, "scale": "eG"},
+            ),
+            title="e_I and e_G per pixel (Fig. 4c, log)",
+            scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
+            axes=(
+                {"label": "iteration"},
+                {"scale": "eI", "label": "e_I/px", "size": 55},
+                {"scale": "eG", "label": "e_G/px", "side": 1, "grid": {"show": False}, "size": 50},
+            ),
+            legend={"live": False},
+            height=h,
+        )
         self.light_plot = gui.add_uplot(
-            _empty(2), ({"label": "iteration"}, {"label": "light level", "stroke": "#bcbd22", "width": 2}),
-            title="Light level", scales=_X_LINEAR,
-            axes=({"label": "iteration"}, {"size": 45}), legend=_QUIET, height=max(90, h - 25))
+            _empty(2),
+            ({"label": "iteration"}, {"label": "light level", "stroke": "#bcbd22", "width": 2}),
+            title="Light level",
+            scales=_X_LINEAR,
+            axes=({"label": "iteration"}, {"size": 45}),
+            legend=_QUIET,
+            height=max(90, h - 25),
+        )
         self.sweep_plot = gui.add_uplot(
-            _empty(3), ({"label": "stage z (µm)"},
-                        {"label": "G/px at z", "stroke": "#17becf", "width": 1.5},
-                        {"label": "G/px now", "stroke": "#d62728", "width": 0, "auto": False,
-                         "points": {"show": True, "size": 10, "space": 0, "fill": "#d62728"}}),
-            title="G vs z (Fig. 3), marker at the current z", scales={**_X_LINEAR, "y": _LOG},
-            axes=({"label": "stage z (µm)"}, {"label": "G/px", "size": 50}), legend={"live": False}, height=h)
+            _empty(3),
+            (
+                {"label": "stage z (µm)"},
+                {"label": "G/px at z", "stroke": "#17becf", "width": 1.5},
+                {
+                    "label": "G/px now",
+                    "stroke": "#d62728",
+                    "width": 0,
+                    "auto": False,
+                    "points": {"show": True, "size": 10, "space": 0, "fill": "#d62728"},
+                },
+            ),
+            title="G vs z (Fig. 3), marker at the current z",
+            scales={**_X_LINEAR, "y": _LOG},
+            axes=({"label": "stage z (µm)"}, {"label": "G/px", "size": 50}),
+            legend={"live": False},
+            height=h,
+        )
 
     def show(self, snap: LabSnapshot) -> None:
-        recs = snap.records[-self._window:]
+        recs = snap.records[-self._window :]
         if recs:
             it = np.array([r.iteration for r in recs], float)
             v = np.array([r.v for r in recs], float) / POSE_UNITS

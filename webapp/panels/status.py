@@ -24,8 +24,9 @@ def _progress(snap: LabSnapshot) -> str:
         verdict = "<b>converged</b>" if snap.converged else "<b style='color:#c92a2a'>not converged</b>"
         return f"{verdict}: {escape(snap.stop_reason or '')}"
     if snap.refining_since is not None:
-        return (f"refining since iteration {snap.refining_since}: the stop rule holds, "
-                f"averaging the noise at a lower gain")
+        return (
+            f"refining since iteration {snap.refining_since}: the stop rule holds, averaging the noise at a lower gain"
+        )
     return "not converged yet"
 
 
@@ -33,26 +34,28 @@ def _last_iteration(snap: LabSnapshot) -> list[str]:
     r = snap.records[-1]
     e = r.error_um_deg
     residual = "" if snap.residual_ratio is None else f" ({snap.residual_ratio:.2f}× the noise)"
-    return [f"error x {e[0]:.2f} y {e[1]:.2f} z {e[2]:.2f} µm · rx {e[3]:.3f} ry {e[4]:.3f} rz {e[5]:.3f} °",
-            f"e_I/px {r.eI_per_pixel:.4g}{residual} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
-            f" · z from {escape(snap.z_source)}"
-            + (" · x, y from coarse registration" if snap.xy_source == "coarse registration" else "")]
+    return [
+        f"error x {e[0]:.2f} y {e[1]:.2f} z {e[2]:.2f} µm · rx {e[3]:.3f} ry {e[4]:.3f} rz {e[5]:.3f} °",
+        f"e_I/px {r.eI_per_pixel:.4g}{residual} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
+        f" · z from {escape(snap.z_source)}"
+        + (" · x, y from coarse registration" if snap.xy_source == "coarse registration" else ""),
+    ]
 
 
 def status_text(snap: LabSnapshot) -> str:
     """The status line as HTML (cheaper for the browser than re-rendering markdown 30 times a second)."""
     speed = "max" if snap.iterations_per_s is None else f"{snap.iterations_per_s:g}"
-    lines = [f"<strong>Iteration {snap.iteration}</strong> · {_state(snap)} · {snap.loop_rate_hz:.1f} it/s "
-             f"(cap {speed})",
-             _progress(snap),
-             f"{escape(snap.config.scenario)} · {snap.config.method} · light {snap.light_level:.2f}"
-             f"{'' if snap.config.light_compensation else ' (raw errors)'} · noise {snap.noise:g}"]
+    lines = [
+        f"<strong>Iteration {snap.iteration}</strong> · {_state(snap)} · {snap.loop_rate_hz:.1f} it/s (cap {speed})",
+        _progress(snap),
+        f"{escape(snap.config.scenario)} · {snap.config.method} · light {snap.light_level:.2f}"
+        f"{'' if snap.config.light_compensation else ' (raw errors)'} · noise {snap.noise:g}",
+    ]
     if snap.records:
         lines += _last_iteration(snap)
     if snap.light_schedule:
         lines.append("light steps: " + ", ".join(f"{lv:g} at {it}" for it, lv in snap.light_schedule))
-    return ("<div style='font-size:0.82rem;line-height:1.35;padding:0 0.75rem 0.5rem'>"
-            + "<br>".join(lines) + "</div>")
+    return "<div style='font-size:0.82rem;line-height:1.35;padding:0 0.75rem 0.5rem'>" + "<br>".join(lines) + "</div>"
 
 
 class StatusLine:

@@ -9,8 +9,9 @@ from __future__ import annotations
 import math
 import sys
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import viser
 
@@ -77,8 +78,15 @@ class Widgets:
         """Post ``command()`` on each click."""
         self.on_click(h, lambda _e: self.post(command()))
 
-    def slider(self, gui: viser.GuiApi, label: str, rng: NumberRange, initial: float,
-               command: Callable[[float], Command | None], hint: str | None = None) -> viser.GuiSliderHandle:
+    def slider(
+        self,
+        gui: viser.GuiApi,
+        label: str,
+        rng: NumberRange,
+        initial: float,
+        command: Callable[[float], Command | None],
+        hint: str | None = None,
+    ) -> viser.GuiSliderHandle:
         initial = float(min(max(initial, rng.lo), rng.hi))
         h = gui.add_slider(label, min=rng.lo, max=rng.hi, step=rng.step, initial_value=initial, hint=hint)
         self.watch_number(h, rng, command)
@@ -105,15 +113,17 @@ class Widgets:
         good, problem = checked_number(value, rng.lo, rng.hi)
         if good is None:
             previous = self._last_good[id(target)]
-            notifications.notify(self.server, event.client, f"{label}: refused", f"{problem}; kept {previous:g}",
-                                 "warning")
+            notifications.notify(
+                self.server, event.client, f"{label}: refused", f"{problem}; kept {previous:g}", "warning"
+            )
             self.push(target, previous)
             return None
         if isinstance(target.value, int):
             good = float(round(good))
         if problem:
-            notifications.notify(self.server, event.client, f"{label}: clamped", f"{problem}; using {good:g}",
-                                 "warning")
+            notifications.notify(
+                self.server, event.client, f"{label}: clamped", f"{problem}; using {good:g}", "warning"
+            )
             self.push(target, type(target.value)(good))
         self._last_good[id(target)] = type(target.value)(good)
         return good
@@ -128,8 +138,13 @@ class Widgets:
             if self._is_echo(event.target, value):
                 return
             if value not in options:
-                notifications.notify(self.server, event.client, f"{label}: refused",
-                                     f"{value!r} is not one of {', '.join(options)}", "warning")
+                notifications.notify(
+                    self.server,
+                    event.client,
+                    f"{label}: refused",
+                    f"{value!r} is not one of {', '.join(options)}",
+                    "warning",
+                )
                 self.push(event.target, self._last_good[id(event.target)])
                 return
             self._last_good[id(event.target)] = value
@@ -172,8 +187,9 @@ class Widgets:
                 fn(event)
             except Exception as exc:
                 traceback.print_exc(file=sys.stderr)
-                notifications.notify(self.server, getattr(event, "client", None), "Not applied",
-                                     f"{type(exc).__name__}: {exc}", "error")
+                notifications.notify(
+                    self.server, getattr(event, "client", None), "Not applied", f"{type(exc).__name__}: {exc}", "error"
+                )
 
         if not in_order:
             return run  # thread pool: fine for slow, order-free work (downloads)
