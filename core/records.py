@@ -8,7 +8,7 @@ import os
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from core.servo.config import TrialConfig
 from core.servo.record import IterationRecord
@@ -29,11 +29,12 @@ class TrialJournal:
     def __init__(self, directory: str | os.PathLike, stem: str, config: TrialConfig, **meta: Any):
         folder = Path(directory)
         folder.mkdir(parents=True, exist_ok=True)
-        self._file, n = None, 0
-        while self._file is None:
+        n = 0
+        while True:
             name = stem if n == 0 else f"{stem}-{n}"
             try:
-                self._file = open(folder / f"{name}.csv", "x", newline="")
+                self._file: TextIO = open(folder / f"{name}.csv", "x", newline="")
+                break
             except FileExistsError:
                 n += 1
         self.csv_path = folder / f"{name}.csv"

@@ -226,7 +226,7 @@ def write_records(path: Path, runner) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        cols = list(zip(*rows)) if rows else [[] for _ in IterationRecord.FIELDS]
+        cols = list(zip(*rows)) if rows else [() for _ in IterationRecord.FIELDS]
         pq.write_table(pa.table({k: list(c) for k, c in zip(IterationRecord.FIELDS, cols)}), path)
         return
     with open(path, "w", newline="") as f:

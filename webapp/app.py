@@ -14,6 +14,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import viser
@@ -65,7 +66,7 @@ class Presenter:
         self.frames = 0
         """Snapshots pushed so far (for benchmarks)."""
         self._shown_version = -1
-        self._shown: dict[str, object] = {}
+        self._shown: dict[str, Any] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="hvslab-presenter", daemon=True)
 

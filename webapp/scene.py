@@ -56,7 +56,7 @@ class SceneStyle:
     camera_look_at: tuple[float, float, float] = (0.0, 0.0, 0.045)
 
 
-def wxyz_from_matrix(R: Array) -> NDArray[np.float64]:
+def wxyz_from_matrix(R: Array) -> NDArray[np.floating]:
     return vtf.SO3.from_matrix(np.asarray(R, float)).wxyz
 
 

@@ -308,6 +308,7 @@ class SimulatedMicroscope:
             blurred = iter(gaussian_blurs(self.sharp_albedo(T_cD, margin), direct))
         large = [s for s, use_mip in zip(sigmas_px, mip) if use_mip]
         if large:  # one grid for them all, at the downsampling the smallest of them allows
+            assert self._mips is not None  # large is empty without mips
             f = 2 ** int(math.floor(math.log2(min(large) / DOWNSAMPLED_MIN_SIGMA_PX)))
             f = min(f, int(4 * 2 ** (len(self._mips) - 1) / self._texels_per_px))  # the coarsest mip's pitch
             coarse, grid_margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
@@ -320,6 +321,7 @@ class SimulatedMicroscope:
         """The scene on a grid of pitch f px reaching ``reach_px`` beyond the view (rounded
         up to whole cells: the margin returned), area-averaged from a grid 4x finer warped
         from the texture's mip level of that pitch."""
+        assert self._mips is not None  # called only where the texture has mips
         pitch = f // 4
         margin = -(-(reach_px + 2 * f) // f) * f
         gw, gh = (4 * -(-(n + 2 * margin) // f) for n in (self.width, self.height))

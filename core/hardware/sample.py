@@ -143,7 +143,7 @@ class Die:
     @property
     def shape(self) -> tuple[int, int]:
         """(rows, cols) of the texture."""
-        return self.albedo.shape  # type: ignore[return-value]
+        return self.albedo.shape
 
     @property
     def pitch_m(self) -> tuple[float, float]:
@@ -296,7 +296,7 @@ def _guillotine(rng, rect, gaps_out, leaves_out, depth=0):
 
 def _adjacency(rects, tol=140.0):
     n = len(rects)
-    nbrs = [set() for _ in range(n)]
+    nbrs: list[set[int]] = [set() for _ in range(n)]
     for a in range(n):
         av0, au0, av1, au1 = rects[a]
         for b in range(a + 1, n):
@@ -313,32 +313,38 @@ def _adjacency(rects, tol=140.0):
 
 def _four_colouring(rng, nbrs):
     """A proper 4-colouring of the (planar) block adjacency graph, or None."""
-    n = len(nbrs)
     for _attempt in range(50):
-        colour: list = [None] * n
-        tie = rng.random(n)
-        budget = [200 + 50 * n]
-
-        def solve():
-            free = [k for k in range(n) if colour[k] is None]
-            if not free:
-                return True
-            # DSATUR: most distinct neighbour colours first, then highest degree
-            k = max(free, key=lambda q: (len({colour[m] for m in nbrs[q]} - {None}), len(nbrs[q]), tie[q]))
-            for c in rng.permutation(4):
-                budget[0] -= 1
-                if budget[0] < 0:
-                    return False
-                if all(colour[m] != c for m in nbrs[k]):
-                    colour[k] = int(c)
-                    if solve():
-                        return True
-                    colour[k] = None
-            return False
-
-        if solve():
+        colour = _four_colouring_attempt(rng, nbrs)
+        if colour is not None:
             return colour
     return None
+
+
+def _four_colouring_attempt(rng, nbrs):
+    """One DSATUR backtracking search with random tie-breaks and a step budget, or None."""
+    n = len(nbrs)
+    colour: list = [None] * n
+    tie = rng.random(n)
+    budget = [200 + 50 * n]
+
+    def solve():
+        free = [k for k in range(n) if colour[k] is None]
+        if not free:
+            return True
+        # DSATUR: most distinct neighbour colours first, then highest degree
+        k = max(free, key=lambda q: (len({colour[m] for m in nbrs[q]} - {None}), len(nbrs[q]), tie[q]))
+        for c in rng.permutation(4):
+            budget[0] -= 1
+            if budget[0] < 0:
+                return False
+            if all(colour[m] != c for m in nbrs[k]):
+                colour[k] = int(c)
+                if solve():
+                    return True
+                colour[k] = None
+        return False
+
+    return colour if solve() else None
 
 
 def _assign_levels(rng, nbrs):
@@ -383,7 +389,7 @@ def _floorplan(spec: DieSpec):
     ring = _ring_um(spec)
     core = (ring, ring, H - ring, W - ring)
     gaps: list[_Gap] = []
-    rects: list[tuple] = []
+    rects: list[tuple[float, float, float, float]] = []
     _guillotine(rng, core, gaps, rects)
     nbrs = _adjacency(rects)
     levels = _assign_levels(rng, nbrs)
@@ -447,7 +453,8 @@ def _pat_sram(rng, h, w, px):
 
     # irregular banks separated by periphery (decoders / sense amplifiers)
     def cuts(n):
-        out, p = [], 0
+        out: list[tuple[int, int]] = []
+        p = 0
         while True:
             p += px(rng.uniform(120.0, 450.0))
             if p >= n - px(60.0):
@@ -928,7 +935,9 @@ def die_mesh(die: Die, max_texture_px: int = 2048):
         ([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], corner_uv),  # +x
         ([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)], corner_uv),  # -x
     ]
-    vertices, uvs, faces = [], [], []
+    vertices: list[tuple[float, float, float]] = []
+    uvs: list[tuple[float, float]] = []
+    faces: list[tuple[int, int, int]] = []
     for corners, quv in quads:
         b = len(vertices)
         vertices += corners

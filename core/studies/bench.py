@@ -75,6 +75,7 @@ def _timed_trial(config, die, warmup: int, one_core: bool = False) -> tuple[np.n
     while not runner.done:
         t0 = time.perf_counter()
         rec = runner.step()
+        assert rec is not None  # step() returns None only once the runner is done
         step_ms.append((time.perf_counter() - t0) * 1e3)
         recs.append(rec)
     recs, step_ms = recs[warmup:], step_ms[warmup:]

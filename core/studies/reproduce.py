@@ -161,14 +161,21 @@ def run_trial(
     for rec in runner.run():
         k = rec.iteration + 1
         if initial is None:
-            initial = runner.last_image.copy()
+            initial = _stepped(runner.last_image).copy()
         if k in snapshots:
-            errors[k] = runner.error_image().copy()
+            errors[k] = _stepped(runner.error_image()).copy()
         if on_iteration is not None:
             on_iteration(rec)
     if runner.records:
-        errors[len(runner.records)] = runner.error_image().copy()
+        errors[len(runner.records)] = _stepped(runner.error_image()).copy()
     return trial_result(run.key, run.what, runner, initial, errors)
+
+
+def _stepped(image: np.ndarray | None) -> np.ndarray:
+    """An image the runner has from its first step on (None only before it)."""
+    if image is None:
+        raise RuntimeError("the runner has not stepped yet")
+    return image
 
 
 def trial_result(
@@ -413,7 +420,7 @@ def fig4(
 def fig5(path: Path, t: TrialResult) -> None:
     fig = _figure(12.0, 6.4)
     axes = fig.subplots(2, 3)
-    grey = dict(cmap="gray", vmin=0, vmax=255)
+    grey = {"cmap": "gray", "vmin": 0, "vmax": 255}
     if t.initial_image is not None:
         axes[0, 0].imshow(t.initial_image, **grey)
     axes[0, 0].set_title("(a) initial image")
@@ -528,8 +535,10 @@ def write_report(path: Path, results: dict) -> None:
     L += [
         f"| Figs. 4-5 (IV-B) | outcome, iterations | converges (Fig. 5 shows iteration 82 and the last) | "
         f"{yes(tr['paper-6dof'])}, {tr['paper-6dof']['iterations']} |",
-        f"| Figs. 6-7 (IV-C) | final z error, hybrid (µm) | {PAPER_IVC_Z_UM['hybrid']:g} | {_fmt(abs(ch['final_error']['z_um']), 3)} |",
-        f"| Figs. 6-7 (IV-C) | final z error, intensity-only (µm) | {PAPER_IVC_Z_UM['intensity']:g} | {_fmt(abs(ci['final_error']['z_um']), 3)} |",
+        f"| Figs. 6-7 (IV-C) | final z error, hybrid (µm) | {PAPER_IVC_Z_UM['hybrid']:g} | "
+        f"{_fmt(abs(ch['final_error']['z_um']), 3)} |",
+        f"| Figs. 6-7 (IV-C) | final z error, intensity-only (µm) | {PAPER_IVC_Z_UM['intensity']:g} | "
+        f"{_fmt(abs(ci['final_error']['z_um']), 3)} |",
     ]
     for t, name in ((ch, "hybrid"), (ci, "intensity-only")):
         L.append(
@@ -749,7 +758,10 @@ def reproduce(
         for run in runs:
             bar.set_postfix_str(run.key)
             trials[run.key] = run_trial(
-                run, die, on_iteration=lambda rec: bar.set_postfix_str(f"{run.key} it {rec.iteration}", refresh=False)
+                run,
+                die,
+                # run_trial calls it within this iteration, so the late-bound `run` is this run
+                on_iteration=lambda rec: bar.set_postfix_str(f"{run.key} it {rec.iteration}", refresh=False),  # noqa: B023
             )
             bar.update()
     finally:

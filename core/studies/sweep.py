@@ -108,8 +108,8 @@ class Box:
     def describe(self) -> str:
         lo, hi = np.asarray(self.lower) / POSE_UNITS, np.asarray(self.upper) / POSE_UNITS
         parts = []
-        for a, u, l, h in zip(AXES, ("µm", "µm", "µm", "°", "°", "°"), lo, hi):
-            parts.append(f"|{a}| <= {h:g} {u}" if math.isclose(-l, h) else f"{a} in [{l:g}, {h:g}] {u}")
+        for a, u, low, high in zip(AXES, ("µm", "µm", "µm", "°", "°", "°"), lo, hi):
+            parts.append(f"|{a}| <= {high:g} {u}" if math.isclose(-low, high) else f"{a} in [{low:g}, {high:g}] {u}")
         return ", ".join(parts)
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Union
 
 from core.servo.laws import LAWS
 
@@ -121,25 +120,25 @@ class SetSpeed:
     """None: as fast as possible."""
 
 
-Command = Union[
-    Start,
-    Pause,
-    StepOnce,
-    Reset,
-    SetMethod,
-    SetGains,
-    SetDesiredAxis,
-    SetDesiredPose,
-    ChoosePreset,
-    RandomStart,
-    SetLight,
-    LightStepNow,
-    ScheduleLightStep,
-    ClearLightSteps,
-    SetLightCompensation,
-    SetNoise,
-    SetSpeed,
-]
+Command = (
+    Start
+    | Pause
+    | StepOnce
+    | Reset
+    | SetMethod
+    | SetGains
+    | SetDesiredAxis
+    | SetDesiredPose
+    | ChoosePreset
+    | RandomStart
+    | SetLight
+    | LightStepNow
+    | ScheduleLightStep
+    | ClearLightSteps
+    | SetLightCompensation
+    | SetNoise
+    | SetSpeed
+)
 
 
 def finite(x: object) -> bool:

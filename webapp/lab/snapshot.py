@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.hardware.sample import Die
+from core.hardware.stage import HexapodGeometry, StageLimits
 from core.servo.config import TrialConfig
 from core.servo.laws import Gains
 from core.servo.record import IterationRecord
@@ -22,10 +23,9 @@ from webapp.lab.notices import Notice
 class LabStatics:
     """What never changes while the lab runs: the stage model and the microscope's geometry."""
 
-    geometry: object
-    """core.hardware.stage.HexapodGeometry (frozen, read-only arrays)."""
-    limits: object
-    """core.hardware.stage.StageLimits."""
+    geometry: HexapodGeometry
+    """Frozen, read-only arrays."""
+    limits: StageLimits
     T_Fc: NDArray[np.float64]
     """Camera pose in the stage base frame F."""
     T_PD: NDArray[np.float64]

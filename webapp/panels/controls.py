@@ -7,6 +7,8 @@ Ranges are in display units (µm, °); the desired pose stays inside Table I of 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import viser
 
@@ -124,6 +126,11 @@ class GainControls:
             )
 
 
+def _set_desired_axis(i: int) -> Callable[[float], c.Command]:
+    """The command a slider of desired-pose axis ``i`` (µm or °) posts."""
+    return lambda v: c.SetDesiredAxis(i, float(v * POSE_UNITS[i]))
+
+
 class TargetControls:
     """The desired pose, one slider per axis; they follow the lab after a clamp or a gizmo drag."""
 
@@ -137,7 +144,7 @@ class TargetControls:
                     axis_label(i),
                     POSE_RANGES[i],
                     float(shown[i]),
-                    lambda v, i=i: c.SetDesiredAxis(i, float(v * POSE_UNITS[i])),
+                    _set_desired_axis(i),
                 )
                 for i in range(6)
             ]

@@ -6,23 +6,24 @@ from __future__ import annotations
 import numpy as np
 import viser
 from numpy.typing import NDArray
+from viser import uplot
 
 from core.units import POSE_UNITS
 from webapp.lab.snapshot import LabSnapshot
 from webapp.panels.layout import PanelLayout
 
 _XYZ = ("#d62728", "#2ca02c", "#1f77b4")
-_X_LINEAR = {"x": {"time": False}}  # uPlot takes x for time otherwise
-_LOG = {"distr": 3, "log": 10}
-_QUIET = {"show": False}
+_X_LINEAR: dict[str, uplot.Scale] = {"x": {"time": False}}  # uPlot takes x for time otherwise
+_LOG: uplot.Scale = {"distr": 3, "log": 10}
+_QUIET: uplot.Legend = {"show": False}
 
 LOG_ERROR_FLOOR = np.array([1e-4] * 3 + [1e-6] * 3)
 """Least |pose error| the log plot shows (µm, °): a tenth of the stage's 1 nm step and below its
 1 µrad (6e-5°); the records' rounding gives exact zeros, which a log axis cannot show."""
 
 
-def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[dict, ...]:
-    out: list[dict] = [{"label": "iteration"}]
+def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[uplot.Series, ...]:
+    out: list[uplot.Series] = [{"label": "iteration"}]
     for i, n in enumerate(names):
         rot = i >= 3
         out.append(
@@ -37,7 +38,7 @@ def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[dict,
     return tuple(out)
 
 
-def _two_axes(label_t: str, label_r: str) -> tuple[dict, ...]:
+def _two_axes(label_t: str, label_r: str) -> tuple[uplot.Axis, ...]:
     return (
         {"label": "iteration"},
         {"scale": "t", "label": label_t, "size": 55},
@@ -57,7 +58,7 @@ def _pose_plot(
     names: tuple[str, ...],
     units: tuple[str, str],
     axis_labels: tuple[str, str],
-    scale: dict,
+    scale: uplot.Scale,
     height: int,
 ) -> viser.GuiUplotHandle:
     """Six series, translations (solid, left axis) and rotations (dashed, right axis)."""
@@ -78,7 +79,7 @@ class PlotsPanel:
     def __init__(self, gui: viser.GuiApi, layout: PanelLayout):
         self._window = layout.plot_window
         h = layout.plot_height_px
-        auto = {"auto": True}
+        auto: uplot.Scale = {"auto": True}
         gui.add_markdown(
             "<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
             "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), "
