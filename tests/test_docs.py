@@ -21,8 +21,10 @@ README = ROOT / "README.md"
 DOCS = ("method.md", "simulator.md", "results.md", "performance.md", "CONTRIBUTING.md", "history.md")
 PAGES = (README, *(ROOT / "docs" / name for name in DOCS))
 README_MAX_BYTES = 12 * 1024
-COMMANDS = ('python3 -m venv .venv && .venv/bin/pip install . && .venv/bin/hvslab serve',
-            'python3 -m venv .venv && .venv/bin/pip install ".[test]" && .venv/bin/python -m pytest -q')
+COMMANDS = (
+    "python3 -m venv .venv && .venv/bin/pip install -c constraints.txt . && .venv/bin/hvslab serve",
+    'python3 -m venv .venv && .venv/bin/pip install -c constraints.txt ".[test]" && .venv/bin/python -m pytest -q',
+)
 """The README's first and third lines; `.ci/run` runs the second."""
 
 _FENCED = re.compile(r"^```.*?^```", re.S | re.M)
