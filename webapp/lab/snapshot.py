@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.hardware.sample import Die
+from core.hardware.stage import HexapodGeometry, StageLimits
 from core.servo.config import TrialConfig
 from core.servo.laws import Gains
 from core.servo.record import IterationRecord
@@ -22,10 +23,9 @@ from webapp.lab.notices import Notice
 class LabStatics:
     """What never changes while the lab runs: the stage model and the microscope's geometry."""
 
-    geometry: object
-    """core.hardware.stage.HexapodGeometry (frozen, read-only arrays)."""
-    limits: object
-    """core.hardware.stage.StageLimits."""
+    geometry: HexapodGeometry
+    """Frozen, read-only arrays."""
+    limits: StageLimits
     T_Fc: NDArray[np.float64]
     """Camera pose in the stage base frame F."""
     T_PD: NDArray[np.float64]
@@ -40,8 +40,16 @@ class LabStatics:
     def of(cls, runner: ServoRunner) -> LabStatics:
         m, stage = runner.microscope, runner.stage
         o = m.config.optics
-        return cls(stage.geometry, stage.limits, m.T_Fc.copy(), m.T_PD.copy(), m.die, (o.width_px, o.height_px),
-                   o.pixel_m, o.projection_distance_m)
+        return cls(
+            stage.geometry,
+            stage.limits,
+            m.T_Fc.copy(),
+            m.T_PD.copy(),
+            m.die,
+            (o.width_px, o.height_px),
+            o.pixel_m,
+            o.projection_distance_m,
+        )
 
 
 @dataclass(frozen=True)
