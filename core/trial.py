@@ -8,9 +8,9 @@ protocols, an ideal calibration read off the simulator, and the simulator's trut
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import asdict, replace
-from typing import Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,12 +39,21 @@ Array = NDArray[np.float64]
 def build_microscope(config: TrialConfig, die: Die | None = None) -> SimulatedMicroscope:
     """The simulated microscope a trial's configuration describes (the procedural die by default)."""
     die = die if die is not None else procedural_die()
-    optics = replace(Optics(), width_px=config.width_px, height_px=config.height_px,
-                     defocus_px_per_m=config.defocus_px_per_m, per_pixel_small_blur=config.focus_wobble)
+    optics = replace(
+        Optics(),
+        width_px=config.width_px,
+        height_px=config.height_px,
+        defocus_px_per_m=config.defocus_px_per_m,
+        per_pixel_small_blur=config.focus_wobble,
+    )
     if config.projection_distance_m is not None:
         optics = replace(optics, projection_distance_m=config.projection_distance_m)
-    mc = MicroscopeConfig(optics=optics, sensor=replace(Sensor(), noise_scale=config.noise),
-                          light_level=config.light_level, seed=config.seed)
+    mc = MicroscopeConfig(
+        optics=optics,
+        sensor=replace(Sensor(), noise_scale=config.noise),
+        light_level=config.light_level,
+        seed=config.seed,
+    )
     return SimulatedMicroscope(die, mc)
 
 
@@ -53,11 +62,16 @@ def ideal_calibration(microscope: SimulatedMicroscope, m_px_per_m: float | None 
     o, s = microscope.config.optics, microscope.config.sensor
     spec = microscope.die.spec
     return Calibration(
-        camera=microscope.camera_model, depth_m=microscope.focus_depth_m, object_pixel_m=o.pixel_m,
-        projection_distance_m=o.projection_distance_m, T_cF=microscope.T_cF, T_PD=microscope.T_PD,
+        camera=microscope.camera_model,
+        depth_m=microscope.focus_depth_m,
+        object_pixel_m=o.pixel_m,
+        projection_distance_m=o.projection_distance_m,
+        T_cF=microscope.T_cF,
+        T_PD=microscope.T_PD,
         sample_size_m=(spec.width_m, spec.height_m),
         m_px_per_m=o.defocus_px_per_m if m_px_per_m is None else m_px_per_m,
-        noise=SensorNoise(s.grey_per_e, s.read_noise_e, microscope.noise_scale))
+        noise=SensorNoise(s.grey_per_e, s.read_noise_e, microscope.noise_scale),
+    )
 
 
 class SimulatedObserver:
@@ -93,8 +107,13 @@ class ServoRunner:
     on a worker thread (results are the same either way).
     """
 
-    def __init__(self, config: TrialConfig, die: Die | None = None, microscope: SimulatedMicroscope | None = None,
-                 one_core: bool = False):
+    def __init__(
+        self,
+        config: TrialConfig,
+        die: Die | None = None,
+        microscope: SimulatedMicroscope | None = None,
+        one_core: bool = False,
+    ):
         self.microscope = microscope if microscope is not None else build_microscope(config, die)
         self.stage = SimulatedHexapod()
         self.microscope.pivot_m = np.asarray(self.stage.pivot, float)
@@ -129,8 +148,16 @@ class ServoRunner:
         m.light_level = config.light_level
         m.reseed(config.seed)
         self.observer = SimulatedObserver(m)
-        self.loop = ServoLoop(StageCamera(m, self.stage), self.stage, ideal_calibration(m), config.law, config.stop,
-                              config.max_iterations, self.observer, self._side_work)
+        self.loop = ServoLoop(
+            StageCamera(m, self.stage),
+            self.stage,
+            ideal_calibration(m),
+            config.law,
+            config.stop,
+            config.max_iterations,
+            self.observer,
+            self._side_work,
+        )
         self.stage.move_to(np.asarray(config.desired, float))
         self._teach_here()
         self.stage.move_to(config.start)

@@ -261,7 +261,9 @@ def cmd_trial(args) -> int:
 
         c = runner.config
         fig4(
-            args.plot, trial_result("trial", "hvslab trial", runner), title=f"{c.scenario.name} · {c.method} (seed {c.seed})"
+            args.plot,
+            trial_result("trial", "hvslab trial", runner),
+            title=f"{c.scenario.name} · {c.method} (seed {c.seed})",
         )
     if args.json:
         print(json.dumps(summary))

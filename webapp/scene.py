@@ -154,6 +154,20 @@ class LabScene:
             wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]),
         )
         self._add_microscope()
+        self._add_target(statics)
+        self.trajectory = sc.add_line_segments(
+            "/trajectory",
+            points=np.zeros((1, 2, 3), np.float32),
+            colors=style.trajectory_color,
+            thickness=style.trajectory_thickness_px,
+            thickness_units="screen",
+            visible=False,
+        )
+        self._shown_traj_len = -1
+
+    def _add_target(self, statics: LabStatics) -> None:
+        """The gizmo that drags the desired pose, with the die's ghost at the target."""
+        sc, style = self.server.scene, self.style
         spec = statics.die.spec
         T = die_transform(statics, np.zeros(6))
         self.gizmo = sc.add_transform_controls(
@@ -171,15 +185,6 @@ class LabScene:
             position=(0.0, 0.0, -spec.thickness_m / 2),
             opacity=style.ghost_opacity,
         )
-        self.trajectory = sc.add_line_segments(
-            "/trajectory",
-            points=np.zeros((1, 2, 3), np.float32),
-            colors=style.trajectory_color,
-            thickness=style.trajectory_thickness_px,
-            thickness_units="screen",
-            visible=False,
-        )
-        self._shown_traj_len = -1
 
     def _add_microscope(self) -> None:
         s, st, sc = self.statics, self.style, self.server.scene

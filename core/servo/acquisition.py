@@ -60,8 +60,10 @@ class CoarseToFine:
         if self.smoothing_px <= 0:
             return
         c = self.calibration
-        motion_px = max(float(np.hypot(remaining[0], remaining[1])) / c.object_pixel_m,
-                        abs(float(remaining[5])) * 0.5 * float(np.hypot(c.camera.width_px, c.camera.height_px)))
+        motion_px = max(
+            float(np.hypot(remaining[0], remaining[1])) / c.object_pixel_m,
+            abs(float(remaining[5])) * 0.5 * float(np.hypot(c.camera.width_px, c.camera.height_px)),
+        )
         self._settled = self._settled + 1 if motion_px < 0.25 * self.smoothing_px else 0
         if self._settled >= 2:
             self.smoothing_px = 0.0 if self.smoothing_px < 1.0 else 0.5 * self.smoothing_px

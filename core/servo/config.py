@@ -80,8 +80,10 @@ class MicroscopeSettings:
             raise ValueError("defocus gain m must be a finite number > 0")
         d = self.projection_distance_m
         if d is not None and not (math.isfinite(d) and MIN_PROJECTION_DISTANCE_M <= d <= MAX_PROJECTION_DISTANCE_M):
-            raise ValueError(f"projection distance must be {MIN_PROJECTION_DISTANCE_M * 1e3:g}-"
-                             f"{MAX_PROJECTION_DISTANCE_M * 1e3:g} mm, got {d * 1e3:g} mm")
+            raise ValueError(
+                f"projection distance must be {MIN_PROJECTION_DISTANCE_M * 1e3:g}-"
+                f"{MAX_PROJECTION_DISTANCE_M * 1e3:g} mm, got {d * 1e3:g} mm"
+            )
         if self.width_px < 64 or self.height_px < 64:
             raise ValueError("image size must be at least 64x64")
 

@@ -10,8 +10,9 @@ at least ``border`` = 10 from every edge, row-major, as ``vpFeatureLuminance`` d
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -54,7 +55,8 @@ def feature_gradient(image: NDArray, border: int) -> tuple[NDArray[np.float32], 
     """``image_gradient(image)`` cropped by ``border``, filtering only the pixels the crop needs."""
     r = len(DERIVATIVE_TAPS) // 2
     if border < r:
-        return tuple(crop(g, border) for g in image_gradient(image))
+        gu, gv = image_gradient(image)
+        return crop(gu, border), crop(gv, border)
     # At least r pixels in from the edge the filter never reaches the extrapolated border.
     gu, gv = image_gradient(crop(image, border - r))
     return crop(gu, r), crop(gv, r)
@@ -66,8 +68,9 @@ def gradient_energy(image: NDArray, border: int = 10) -> float:
     return (cv2.norm(gu, cv2.NORM_L2SQR) + cv2.norm(gv, cv2.NORM_L2SQR)) / gu.size
 
 
-def luminance_interaction(gu: NDArray, gv: NDArray, k: Intrinsics, border: int = 10,
-                          cropped: bool = False) -> NDArray[np.float32]:
+def luminance_interaction(
+    gu: NDArray, gv: NDArray, k: Intrinsics, border: int = 10, cropped: bool = False
+) -> NDArray[np.float32]:
     """L_I = -grad(I) L_x (eqs. 8-12) for every feature pixel, columns (vx, vy, vz, wx, wy, wz).
 
     Row order is ViSP's (i outer, j inner). The vz column is included for the intensity-only
@@ -104,7 +107,9 @@ class DefocusPlane:
     m_px_per_m: float
 
 
-def plane_depth_rates(plane: DefocusPlane, k: Intrinsics, border: int, shape: tuple[int, int]) -> tuple[NDArray, NDArray]:
+def plane_depth_rates(
+    plane: DefocusPlane, k: Intrinsics, border: int, shape: tuple[int, int]
+) -> tuple[NDArray, NDArray]:
     """(Z - Z_focus, dZ/dt per twist) at each feature pixel of ``shape`` (full frame).
 
     Z = c / (n . x~) is the depth of the plane point seen at x~ = (x, y, 1). Under the camera
@@ -187,8 +192,9 @@ def _moments(f: NDArray[np.float32], Y: NDArray, X: NDArray) -> NDArray[np.float
     return Y.T @ (f @ X.astype(f.dtype, copy=False))
 
 
-def _gradient_product_moments(gu: NDArray[np.float32], gv: NDArray[np.float32], Y: NDArray, X: NDArray,
-                              block_rows: int = 32) -> NDArray[np.float64]:
+def _gradient_product_moments(
+    gu: NDArray[np.float32], gv: NDArray[np.float32], Y: NDArray, X: NDArray, block_rows: int = 32
+) -> NDArray[np.float64]:
     """The moments of gu^2, gu gv and gv^2 (3 x q x p), in float64.
 
     A few rows at a time, in buffers reused across blocks: they stay in cache, and large
@@ -260,8 +266,9 @@ class CoarseMatch:
     """The same at the candidate shift (rounded to the grid; -1 outside the searched range)."""
 
 
-def coarse_match(current: NDArray, reference: NDArray, candidate: tuple[float, float] = (0.0, 0.0),
-                 max_fraction: float = 0.45) -> CoarseMatch:
+def coarse_match(
+    current: NDArray, reference: NDArray, candidate: tuple[float, float] = (0.0, 0.0), max_fraction: float = 0.45
+) -> CoarseMatch:
     """The integer shift with current(v, u) ~ reference(v + dv, u + du) at the peak of the
     zero-mean normalised cross-correlation over the two images' overlap, for shifts up to
     ``max_fraction`` of each side, and the correlation at ``candidate`` (du, dv).
@@ -306,8 +313,14 @@ class PhotometricFeature:
     light-level change (our addition; the paper's law has none).
     """
 
-    def __init__(self, desired: NDArray, intrinsics: Intrinsics, border: int = 10,
-                 mode: InteractionMode = "desired", light_compensation: bool = False):
+    def __init__(
+        self,
+        desired: NDArray,
+        intrinsics: Intrinsics,
+        border: int = 10,
+        mode: InteractionMode = "desired",
+        light_compensation: bool = False,
+    ):
         if mode not in ("desired", "current", "mean"):
             raise ValueError(f"interaction mode must be desired, current or mean, not {mode!r}")
         self.intrinsics, self.base_border, self.mode = intrinsics, border, mode
@@ -379,8 +392,11 @@ class PhotometricFeature:
         sigma_px = 0.0 if sigma_px < 0.3 else float(sigma_px)
         smoothing_px = 0.0 if smoothing_px < 0.3 else float(smoothing_px)
         total = float(np.hypot(sigma_px, smoothing_px))
-        if (self.blur_px >= 0 and smoothing_px == self.smoothing_px
-                and abs(total - self.blur_px) <= max(0.1 * self.blur_px, 0.15)):
+        if (
+            self.blur_px >= 0
+            and smoothing_px == self.smoothing_px
+            and abs(total - self.blur_px) <= max(0.1 * self.blur_px, 0.15)
+        ):
             return
         self.blur_px, self.smoothing_px, self.sigma_px = total, smoothing_px, sigma_px
         self.reference_version += 1
@@ -499,8 +515,12 @@ class PhotometricFeature:
         """(B^T, L^T B, B^T B, L^T A, B^T A) for the reference as it is (sharp, desired mode), else
         None. A = m^2 Laplacian(I) (:func:`defocus_laplacian`) and B = A dZ/dt (N x 6), the
         defocus term of L_I (:func:`defocus_interaction`) per metre of a level die's offset."""
-        if (self._wobble_source is None or self.mode != "desired" or self.blur_px != 0.0
-                or self.defocus_plane is not None):
+        if (
+            self._wobble_source is None
+            or self.mode != "desired"
+            or self.blur_px != 0.0
+            or self.defocus_plane is not None
+        ):
             return None
         if self._wobble is None:  # at blur 0 the reference is always I* itself: built once
             k = self.intrinsics
@@ -520,8 +540,9 @@ class PhotometricFeature:
         terms = self._wobble_terms()
         return None if terms is None else (terms[0] @ e).astype(np.float64)
 
-    def wobble_normal_equations(self, LtL: NDArray, Lte: NDArray, Bte: NDArray,
-                                offset_m: float) -> tuple[NDArray, NDArray]:
+    def wobble_normal_equations(
+        self, LtL: NDArray, Lte: NDArray, Bte: NDArray, offset_m: float
+    ) -> tuple[NDArray, NDArray]:
         """L^T L and L^T e of L = L_I + offset B, the level die ``offset_m`` from focus (m, along
         the optical axis; eqs. 13-15's blur, beyond the paper).
 
@@ -537,7 +558,9 @@ class PhotometricFeature:
         B^T of it flips with the dither too. (With the renderer's uniform-blur shortcut still
         on, rx had rocked by ±0.005° in step with the dither: paper-6dof seeds 0-29, median
         |rx| 0.0052° against 0.0012° without B; ``Optics.per_pixel_small_blur`` ended that.)"""
-        _, cross, BtB, LtA, BtA = self._wobble_terms()
+        terms = self._wobble_terms()
+        assert terms is not None, "the wobble term needs the reference's source frames (set_wobble_source)"
+        _, cross, BtB, LtA, BtA = terms
         d = offset_m
         LtL = LtL + d * (cross + cross.T) + d**2 * BtB
         return LtL, Lte + d * Bte - 0.5 * d**2 * (LtA + d * BtA)
@@ -548,8 +571,9 @@ class PhotometricFeature:
             return self.L_desired
         if image is None:
             raise ValueError(f"interaction mode {self.mode!r} needs the current image")
-        L = luminance_interaction(*feature_gradient(self.compensated(image), self.border), self.intrinsics,
-                                  self.border, cropped=True)
+        L = luminance_interaction(
+            *feature_gradient(self.compensated(image), self.border), self.intrinsics, self.border, cropped=True
+        )
         if self._defocus_L is not None:
             L += self._defocus_L  # the reference's defocus, for want of the current image's
         return L if self.mode == "current" else 0.5 * (L + self.L_desired)
@@ -682,9 +706,15 @@ class GradientEnergyFeature:
     shift when the light level changes the shot noise.
     """
 
-    def __init__(self, desired: NDArray, m_px_per_m: float, border: int = 10,
-                 noise_variance: Callable[[float], float] | None = None, desired_frames: int = 1,
-                 light_compensation: bool = False):
+    def __init__(
+        self,
+        desired: NDArray,
+        m_px_per_m: float,
+        border: int = 10,
+        noise_variance: Callable[[float], float] | None = None,
+        desired_frames: int = 1,
+        light_compensation: bool = False,
+    ):
         self.m, self.border = m_px_per_m, border
         self.noise_variance = noise_variance
         self.light_compensation = light_compensation
@@ -746,8 +776,9 @@ class GradientEnergyFeature:
         gu, gv = feature_gradient(image, self.border)
         g = gu * gu + gv * gv
         mask = usable.astype(np.uint8)
-        G = self._compensated_energy(cv2.mean(g, mask)[0], cv2.mean(roi, mask)[0],
-                                     cv2.mean(crop(self._desired, self.border), mask)[0])
+        G = self._compensated_energy(
+            cv2.mean(g, mask)[0], cv2.mean(roi, mask)[0], cv2.mean(crop(self._desired, self.border), mask)[0]
+        )
         G_star = cv2.mean(self._desired_g, mask)[0] - self._desired_noise_floor
         return self.G_desired * G / max(G_star, 1e-12)
 

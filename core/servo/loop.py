@@ -78,9 +78,17 @@ class ServoLoop:
     then :meth:`step` until :attr:`done`. ``side_work`` runs the focus-peak fit and e_I beside
     the grab and G (None: inline)."""
 
-    def __init__(self, camera: Camera, stage: Stage, calibration: Calibration, law: LawConfig,
-                 rule: StopRule = StopRule(), max_iterations: int = 400, observer: Observer | None = None,
-                 side_work: Executor | None = None):
+    def __init__(
+        self,
+        camera: Camera,
+        stage: Stage,
+        calibration: Calibration,
+        law: LawConfig,
+        rule: StopRule = StopRule(),
+        max_iterations: int = 400,
+        observer: Observer | None = None,
+        side_work: Executor | None = None,
+    ):
         self.camera, self.stage, self.calibration, self.config = camera, stage, calibration, law
         self.observer, self.max_iterations = observer, max_iterations
         self._submit = side_work.submit if side_work is not None else _inline
@@ -99,7 +107,9 @@ class ServoLoop:
         max_rate = np.asarray(self.stage.limits.max_speed, float)
         self.law, self.handover_law = make_law(law.method, self.gains, max_rate), IntensityLaw(self.gains, max_rate)
         self.handover = TiltedTargetHandover(ref.target_blur_px)
-        self.wobble = FocusWobble(self.photometric, self.law.z_from_gradient and law.focus_wobble and law.light_compensation)
+        self.wobble = FocusWobble(
+            self.photometric, self.law.z_from_gradient and law.focus_wobble and law.light_compensation
+        )
         self.coarse = CoarseRegistration(self.photometric, law.defocus_aware)
         half_view_m = 0.5 * max(c.camera.width_px, c.camera.height_px) * c.object_pixel_m
         self.drive = FocusDrive(self.gradient, self.peak, self.side, rule, half_view_m)
@@ -119,7 +129,9 @@ class ServoLoop:
     def set_gains(self, gains: Gains) -> None:
         self.gains = gains
         refining = self.stop.refining_since is not None
-        self.law.gains = self.handover_law.gains = replace(gains, lam=gains.lam * self.stop.rule.refine_gain) if refining else gains
+        self.law.gains = self.handover_law.gains = (
+            replace(gains, lam=gains.lam * self.stop.rule.refine_gain) if refining else gains
+        )
 
     def light_changed(self, new_level: bool = True) -> None:
         """The scene's light changed: G before and after do not lie on one focus peak."""
@@ -155,10 +167,21 @@ class ServoLoop:
         t3 = time.perf_counter()
         self.last_image = image
         obs = self.observer
-        rec = IterationRecord(self.iteration, tuple(out.q_dot), tuple(obs.pose_error(q) if obs else NO_TRUTH), f.eI,
-                              abs(f.meas.e_G), f.meas.G, f.meas.sigma_px, self.side.side,
-                              obs.light_level if obs else math.nan, (t1 - t0) * 1e3, (t2 - t1) * 1e3,
-                              (t3 - t2) * 1e3, tuple(q))
+        rec = IterationRecord(
+            self.iteration,
+            tuple(out.q_dot),
+            tuple(obs.pose_error(q) if obs else NO_TRUTH),
+            f.eI,
+            abs(f.meas.e_G),
+            f.meas.G,
+            f.meas.sigma_px,
+            self.side.side,
+            obs.light_level if obs else math.nan,
+            (t1 - t0) * 1e3,
+            (t2 - t1) * 1e3,
+            (t3 - t2) * 1e3,
+            tuple(q),
+        )
         self.history.append(rec, self.epoch)
         if obs is not None:
             self.history.trajectory.append(obs.sample_position(q))
@@ -191,10 +214,20 @@ class ServoLoop:
     def _control(self, f: Features, image: NDArray[np.uint8], q: Array, focus_h: float, fit) -> ControlOutput:
         """Eq. 5 through eq. 4's chain on the intensity axes, eq. 28 (or the hand-over) on z."""
         R, t = self.calibration.T_cF[:3, :3], self.calibration.T_cF[:3, 3]
-        kin = Kinematics.at(R, R @ (np.asarray(self.stage.pivot, float) + q[:3]) + t,
-                            self.stage.pose_rate_jacobian(q), self.reference.view_centre_c)
-        base = LawInput(kin, f.LtL, f.Lte, self.iteration, self.noise_variance(cv2.mean(image)[0]),
-                        misfit_variance(f.ete, f.e.size, f.LtL, f.Lte))
+        kin = Kinematics.at(
+            R,
+            R @ (np.asarray(self.stage.pivot, float) + q[:3]) + t,
+            self.stage.pose_rate_jacobian(q),
+            self.reference.view_centre_c,
+        )
+        base = LawInput(
+            kin,
+            f.LtL,
+            f.Lte,
+            self.iteration,
+            self.noise_variance(cv2.mean(image)[0]),
+            misfit_variance(f.ete, f.e.size, f.LtL, f.Lte),
+        )
         self.xy_coarse = False
         if not self.law.z_from_gradient:
             return self.law.compute(base)
@@ -210,8 +243,12 @@ class ServoLoop:
         if coarse is not None:
             self.xy_coarse = True
             out = self.law.compute(replace(inputs, xy_offset_m=coarse))
-        self.drive.sample(focus_h, f.meas, np.mean(self.stop.remaining[-3:] + [out.remaining], axis=0),
-                          ~out.driven & (self.smoothing.smoothing_px == 0))
+        self.drive.sample(
+            focus_h,
+            f.meas,
+            np.mean(self.stop.remaining[-3:] + [out.remaining], axis=0),
+            ~out.driven & (self.smoothing.smoothing_px == 0),
+        )
         return out
 
     def _act(self, out: ControlOutput, f: Features, q: Array, focus_h: float) -> None:
@@ -223,8 +260,18 @@ class ServoLoop:
         z = None
         if self.law.z_from_gradient and not self.handover.handed_over:
             z = self.drive.status(self.focus_height(q))
-        v = verdict(self.stop, out, f.eI, self.iteration, z, self.photometric.reference_version,
-                    lambda: self._residual_ratio(f.eI), self.history.z_m(), self.history.G(), self.history.epochs)
+        v = verdict(
+            self.stop,
+            out,
+            f.eI,
+            self.iteration,
+            z,
+            self.photometric.reference_version,
+            lambda: self._residual_ratio(f.eI),
+            self.history.z_m(),
+            self.history.G(),
+            self.history.epochs,
+        )
         if v is not None and v.refine:
             self.set_gains(self.gains)
             self.peak.window += self.stop.rule.refine_iterations
@@ -249,8 +296,13 @@ class ServoLoop:
 
     def _residual_ratio(self, eI: float) -> float:
         image = self.last_image
-        return residual_ratio(eI, self.noise_variance(cv2.mean(image)[0]), self.photometric.light_gain(image),
-                              self.gradient.desired_noise_variance)
+        assert image is not None, "the residual needs a grabbed frame"
+        return residual_ratio(
+            eI,
+            self.noise_variance(cv2.mean(image)[0]),
+            self.photometric.light_gain(image),
+            self.gradient.desired_noise_variance,
+        )
 
     @property
     def residual_ratio(self) -> float | None:

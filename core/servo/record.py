@@ -26,14 +26,53 @@ class IterationRecord:
     control_ms: float
     pose: tuple[float, ...]
 
-    FIELDS = ("iteration", "vx", "vy", "vz", "wx", "wy", "wz", "x_um", "y_um", "z_um", "rx_deg", "ry_deg",
-              "rz_deg", "eI_per_pixel", "eG_per_pixel", "G_per_pixel", "sigma_px", "focus_side", "light_level",
-              "render_ms", "features_ms", "control_ms", "q_x", "q_y", "q_z", "q_rx", "q_ry", "q_rz")
+    FIELDS = (
+        "iteration",
+        "vx",
+        "vy",
+        "vz",
+        "wx",
+        "wy",
+        "wz",
+        "x_um",
+        "y_um",
+        "z_um",
+        "rx_deg",
+        "ry_deg",
+        "rz_deg",
+        "eI_per_pixel",
+        "eG_per_pixel",
+        "G_per_pixel",
+        "sigma_px",
+        "focus_side",
+        "light_level",
+        "render_ms",
+        "features_ms",
+        "control_ms",
+        "q_x",
+        "q_y",
+        "q_z",
+        "q_rx",
+        "q_ry",
+        "q_rz",
+    )
 
     def row(self) -> list[float]:
-        return [self.iteration, *self.v, *self.error_um_deg, self.eI_per_pixel, self.eG_per_pixel,
-                self.G_per_pixel, self.sigma_px, self.focus_side, self.light_level, self.render_ms,
-                self.features_ms, self.control_ms, *self.pose]
+        return [
+            self.iteration,
+            *self.v,
+            *self.error_um_deg,
+            self.eI_per_pixel,
+            self.eG_per_pixel,
+            self.G_per_pixel,
+            self.sigma_px,
+            self.focus_side,
+            self.light_level,
+            self.render_ms,
+            self.features_ms,
+            self.control_ms,
+            *self.pose,
+        ]
 
     @classmethod
     def from_row(cls, values) -> IterationRecord:
@@ -43,7 +82,22 @@ class IterationRecord:
             raise ValueError(f"a record has {len(cls.FIELDS)} values, not {len(v)}")
         if not (math.isfinite(v[0]) and v[0] >= 0 and v[0] == int(v[0])):
             raise ValueError(f"the iteration must be a whole number >= 0, not {values[0]!r}")
-        return cls(int(v[0]), tuple(v[1:7]), tuple(v[7:13]), *v[13:22], tuple(v[22:28]))
+        eI, eG, G, sigma, side, light, render, features, control = v[13:22]
+        return cls(
+            int(v[0]),
+            tuple(v[1:7]),
+            tuple(v[7:13]),
+            eI,
+            eG,
+            G,
+            sigma,
+            side,
+            light,
+            render,
+            features,
+            control,
+            tuple(v[22:28]),
+        )
 
 
 @dataclass

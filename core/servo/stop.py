@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -80,8 +80,12 @@ class StopRule:
             raise ValueError("dither_px must be in (0, 0.2] px of blur")
         if not (math.isfinite(self.residual_ratio) and self.residual_ratio > 1):
             raise ValueError("residual_ratio must be a finite number > 1")
-        if not (self.drift_window >= 10 and 0 < self.drift_G_drop < 1
-                and math.isfinite(self.drift_min_um) and self.drift_min_um >= 0):
+        if not (
+            self.drift_window >= 10
+            and 0 < self.drift_G_drop < 1
+            and math.isfinite(self.drift_min_um)
+            and self.drift_min_um >= 0
+        ):
             raise ValueError("drift_window must be >= 10, drift_G_drop in (0, 1) and drift_min_um >= 0")
 
     @property
@@ -142,8 +146,8 @@ class StopPolicy:
         rule = self.rule
         self.remaining.append(out.remaining)
         self.remaining_std.append(out.remaining_std.copy())
-        recent = np.array(self.remaining[-rule.window:])
-        noise = np.array(self.remaining_std[-rule.window:]).mean(axis=0) / math.sqrt(rule.window)
+        recent = np.array(self.remaining[-rule.window :])
+        noise = np.array(self.remaining_std[-rule.window :]).mean(axis=0) / math.sqrt(rule.window)
         if z is not None and z.peak_active and len(recent) > 1:
             # The dither's image changes scatter the estimates beyond the sensor noise.
             noise = np.maximum(noise, recent.std(axis=0, ddof=1) / math.sqrt(len(recent)))
@@ -198,8 +202,10 @@ def defocus_drift(rule: StopRule, z_m: list[float], G: list[float], epochs: list
         return ""
     if not (before > 0 and after < (1.0 - rule.drift_G_drop) * before):
         return ""
-    return (f"the die is drifting out of focus: over {n} iterations z moved {abs(moved):.0f} µm "
-            f"{'up' if moved > 0 else 'down'} and G fell by {100 * (1 - after / before):.0f} %")
+    return (
+        f"the die is drifting out of focus: over {n} iterations z moved {abs(moved):.0f} µm "
+        f"{'up' if moved > 0 else 'down'} and G fell by {100 * (1 - after / before):.0f} %"
+    )
 
 
 def G_status(G: float, G_desired: float) -> str:
@@ -222,8 +228,10 @@ def refusal_context(rule: StopRule, z_m: list[float], G: list[float], epochs: li
     moved, before, after = z_and_G_trend(z_m[start:], G[start:])
     trend = ""
     if abs(moved) >= rule.drift_min_um / 2 and before > 0 and after < 0.9 * before:
-        trend = (f"over {len(z_m) - start} iterations z moved {abs(moved):.0f} µm {'up' if moved > 0 else 'down'} "
-                 f"while G fell by {100 * (1 - after / before):.0f} %: the law drove the die away from focus; ")
+        trend = (
+            f"over {len(z_m) - start} iterations z moved {abs(moved):.0f} µm {'up' if moved > 0 else 'down'} "
+            f"while G fell by {100 * (1 - after / before):.0f} %: the law drove the die away from focus; "
+        )
     return f" ({trend}{G_status(G[-1], G_desired)})"
 
 
@@ -234,13 +242,16 @@ def unfinished(policy: StopPolicy, G_last: float | None, G_desired: float, resid
     if policy.refining_since is not None:
         parts.append(f"refining since iteration {policy.refining_since}")
     if policy.unsettled:
-        est = ", ".join(f"{AXES[i]} {value / POSE_UNITS[i]:.3g}{' µm' if i < 3 else '°'}" for i, value in policy.unsettled)
+        est = ", ".join(
+            f"{AXES[i]} {value / POSE_UNITS[i]:.3g}{' µm' if i < 3 else '°'}" for i, value in policy.unsettled
+        )
         parts.append(f"not settled on {', '.join(AXES[i] for i, _ in policy.unsettled)} (estimated remaining {est})")
     if G_last is not None and G_desired > 0:
         parts.append(G_status(G_last, G_desired))
     if residual_ratio is not None and residual_ratio > policy.rule.residual_ratio:
-        parts.append(f"the intensity error is {residual_ratio:.1f}x what the sensor noise explains: the image does "
-                     "not match I*")
+        parts.append(
+            f"the intensity error is {residual_ratio:.1f}x what the sensor noise explains: the image does not match I*"
+        )
     return "; ".join(parts) or "the stop test's window was not yet full"
 
 
@@ -251,8 +262,18 @@ def residual_ratio(eI: float, frame_noise_var: float, light_gain: float, desired
     return eI / max(expected, QUANTISATION_VARIANCE_GREY2)
 
 
-def verdict(policy: StopPolicy, out, eI: float, iteration: int, z: ZStatus | None, reference_version: int,
-            ratio: Callable[[], float], z_m: list[float], G: list[float], epochs: list[int]) -> Verdict | None:
+def verdict(
+    policy: StopPolicy,
+    out,
+    eI: float,
+    iteration: int,
+    z: ZStatus | None,
+    reference_version: int,
+    ratio: Callable[[], float],
+    z_m: list[float],
+    G: list[float],
+    epochs: list[int],
+) -> Verdict | None:
     """Converged, stalled or diverged (with the reason), refine (the window first settled), or None.
 
     ``ratio`` gives :func:`residual_ratio` of this iteration, asked only once the steps settled.
@@ -264,14 +285,18 @@ def verdict(policy: StopPolicy, out, eI: float, iteration: int, z: ZStatus | Non
     if settled is not None:
         r = ratio()
         if r > rule.residual_ratio:
-            return Verdict(reason=f"stalled: the steps settled, but the intensity error is {r:.1f}x what the "
-                           "sensor noise explains: the image does not match I* (a light change with light "
-                           "compensation off, an occlusion, another sample?)")
+            return Verdict(
+                reason=f"stalled: the steps settled, but the intensity error is {r:.1f}x what the "
+                "sensor noise explains: the image does not match I* (a light change with light "
+                "compensation off, an occlusion, another sample?)"
+            )
         refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
         held = [AXES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
         unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
-        return Verdict(reason=f"converged: remaining error within tolerance or noise on every axis{refined}"
-                       f"{unresolved}", converged=True)
+        return Verdict(
+            reason=f"converged: remaining error within tolerance or noise on every axis{refined}{unresolved}",
+            converged=True,
+        )
     if policy.diverging(eI, reference_version):
         return Verdict(reason=f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
     drift = defocus_drift(rule, z_m, G, epochs)

@@ -44,7 +44,9 @@ def pose_problem(stage: Stage, calibration: Calibration, law: LawConfig, pose: A
     blur = calibration.m_px_per_m * calibration.view_depth_spread_m(pose, pivot)
     limit = max_target_blur_px(law)
     if role == "desired" and blur > limit:
-        return (f"the desired pose tilts the die so far that, with the view centre in focus, the "
-                f"view's corners blur by {blur:.2f} px (at most {limit:g} px: beyond it this law is "
-                "not known to reach so slanted a target within the paper's accuracy)")
+        return (
+            f"the desired pose tilts the die so far that, with the view centre in focus, the "
+            f"view's corners blur by {blur:.2f} px (at most {limit:g} px: beyond it this law is "
+            "not known to reach so slanted a target within the paper's accuracy)"
+        )
     return ""

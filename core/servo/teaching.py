@@ -7,8 +7,8 @@ the intensity law's z response come from frames a few dithers above and below.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,26 +62,45 @@ def focus_point_height(q: Array, pivot: Array, point_P: Array) -> float:
     return float(T[2, :3] @ point_P + T[2, 3])
 
 
-def teach(camera: Camera, stage: Stage, calibration: Calibration, law: LawConfig, rule: StopRule,
-          noise_variance: Callable[[float], float]) -> Reference:
+def teach(
+    camera: Camera,
+    stage: Stage,
+    calibration: Calibration,
+    law: LawConfig,
+    rule: StopRule,
+    noise_variance: Callable[[float], float],
+) -> Reference:
     """Teach the stage's current pose as the desired one; leaves the stage there."""
     q = np.asarray(stage.pose(), float)
     pivot = np.asarray(stage.pivot, float)
     image = mean_frame(camera, law.desired_frames)
     view_centre = np.array([0.0, 0.0, calibration.depth_m])
     point_P = (invert(platform_transform(q, pivot)) @ (calibration.T_Fc @ np.append(view_centre, 1.0)))[:3]
-    photometric = PhotometricFeature(image, calibration.intrinsics, mode=LAWS[law.method].interaction or law.interaction,
-                                     light_compensation=law.light_compensation)
-    gradient = GradientEnergyFeature(image, calibration.m_px_per_m, noise_variance=noise_variance,
-                                     desired_frames=law.desired_frames, light_compensation=law.light_compensation)
+    photometric = PhotometricFeature(
+        image,
+        calibration.intrinsics,
+        mode=LAWS[law.method].interaction or law.interaction,
+        light_compensation=law.light_compensation,
+    )
+    gradient = GradientEnergyFeature(
+        image,
+        calibration.m_px_per_m,
+        noise_variance=noise_variance,
+        desired_frames=law.desired_frames,
+        light_compensation=law.light_compensation,
+    )
     target_blur = gradient.m * calibration.view_depth_spread_m(q, pivot)
     if law.models_defocus and target_blur > TILTED_TARGET_BLUR_PX:
         T = calibration.sample_in_camera(q, pivot)
         n = T[:3, 2]
         plane = DefocusPlane(tuple(n), float(n @ T[:3, 3]), calibration.depth_m, calibration.m_px_per_m)
         photometric.set_defocus_plane(plane, mean_frame(camera, law.desired_frames))
-    peak = FocusPeak(gradient.model, gradient.m, dither_px=rule.focus_dither_px,
-                     max_dither_m=MAX_DITHER_SCALE * calibration.projection_distance_m)
+    peak = FocusPeak(
+        gradient.model,
+        gradient.m,
+        dither_px=rule.focus_dither_px,
+        max_dither_m=MAX_DITHER_SCALE * calibration.projection_distance_m,
+    )
     if law.z_from_gradient and target_blur <= TILTED_TARGET_BLUR_PX:
         step = max(Z_RESPONSE_STEP_DITHERS * peak.dither_m, MIN_Z_RESPONSE_STEP_M)
         frames = z_step_frames(camera, stage, q, step, law.desired_frames)
@@ -94,13 +113,14 @@ def teach(camera: Camera, stage: Stage, calibration: Calibration, law: LawConfig
     return reference
 
 
-def z_step_frames(camera: Camera, stage: Stage, q: Array, step_m: float,
-                  n: int) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+def z_step_frames(
+    camera: Camera, stage: Stage, q: Array, step_m: float, n: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
     """Mean frames ``step_m`` above and below pose ``q``, or None where the stage cannot go;
     the stage is back at ``q`` after. Their difference over 2 ``step_m`` is the image's change
     per metre of stage z: the central difference cancels the defocus blur and leaves the image
     scale and whatever else z moves."""
-    frames = []
+    frames: list[NDArray[np.float32]] = []
     for sign in (1.0, -1.0):
         pose = q + sign * step_m * np.eye(6)[2]
         if not stage.reachable(pose)[0]:
@@ -113,8 +133,9 @@ def z_step_frames(camera: Camera, stage: Stage, q: Array, step_m: float,
     return frames[0], frames[1]
 
 
-def scale_slope(gradient: GradientEnergyFeature, frames: tuple[NDArray[np.float32], NDArray[np.float32]],
-                step_m: float) -> float:
+def scale_slope(
+    gradient: GradientEnergyFeature, frames: tuple[NDArray[np.float32], NDArray[np.float32]], step_m: float
+) -> float:
     """s = d ln G / dz from the image scale alone (1/m): (G+ - G-) / ((G+ + G-) step) over the
     frames ``step_m`` above and below focus. The defocus blurs both alike (eq. 15 is
     symmetric) and cancels from the ratio; G is taken as the focus-peak fit takes it."""

@@ -219,7 +219,7 @@ def make_specs(
         for j in range(int(n)):
             offset, trial_seed = draw_start(box, seed, j)
             for method in methods:
-                cfg = TrialConfig(
+                cfg = TrialConfig.build(
                     desired=desired,
                     start_offset=offset,
                     method=method,

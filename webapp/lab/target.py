@@ -8,7 +8,6 @@ moved to the nearest acceptable pose towards it, with a notice.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray

@@ -30,5 +30,15 @@ def make_law(name: str, gains: Gains, max_rate: Array) -> ControlLaw:
     return LAWS[name](gains, max_rate)
 
 
-__all__ = ["LAWS", "ControlLaw", "ControlOutput", "Gains", "HybridLaw", "IntensityLaw", "Kinematics", "LawInput",
-           "ZCommand", "make_law"]
+__all__ = [
+    "LAWS",
+    "ControlLaw",
+    "ControlOutput",
+    "Gains",
+    "HybridLaw",
+    "IntensityLaw",
+    "Kinematics",
+    "LawInput",
+    "ZCommand",
+    "make_law",
+]

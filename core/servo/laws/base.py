@@ -51,9 +51,11 @@ class Gains:
             raise ValueError("dt_s must be > 0")
         for name in ("lam", "lam_z"):
             if getattr(self, name) * self.dt_s > 1.0:
-                raise ValueError(f"gain {name} = {getattr(self, name):g}/s is above 1/dt = {1 / self.dt_s:g}/s: one "
-                                 "step would move past the estimated error and the sampled loop overshoots "
-                                 "(at 30/s paper-6dof ends in a limit cycle)")
+                raise ValueError(
+                    f"gain {name} = {getattr(self, name):g}/s is above 1/dt = {1 / self.dt_s:g}/s: one "
+                    "step would move past the estimated error and the sampled loop overshoots "
+                    "(at 30/s paper-6dof ends in a limit cycle)"
+                )
 
     def mu_at(self, iteration: int) -> float:
         return self.mu if iteration < self.mu_switch_iteration else self.mu_final
@@ -88,7 +90,7 @@ class Kinematics:
 
     def stage_rates(self, nu: Array) -> Array:
         """Stage pose rates (m/s, rad/s) realising the view-centred twist ``nu``."""
-        return np.linalg.solve(self.A, self.T_f @ nu)
+        return np.asarray(np.linalg.solve(self.A, self.T_f @ nu), np.float64)
 
     def saturated_stage_rates(self, nu: Array, max_rate: Array) -> Array:
         """Stage pose rates for ``nu`` saturated as a view-centred twist (:func:`saturate`), then
@@ -172,5 +174,7 @@ class ControlLaw(Protocol):
     interaction: ClassVar[InteractionMode | None]
     """The image whose gradient L_I must be built from, or None for the trial's choice."""
     gains: Gains
+
+    def __init__(self, gains: Gains, max_rate: Array) -> None: ...
 
     def compute(self, inputs: LawInput) -> ControlOutput: ...

@@ -12,15 +12,15 @@ def levenberg_marquardt_rate(H: Array, g: Array, lam: float, mu: float) -> Array
     """Eq. 5: q_dot = -lam (H + mu diag(H))^-1 g with H = J^T J and g = J^T e."""
     A = H.copy()
     A.flat[:: len(H) + 1] *= 1.0 + mu
-    return -lam * np.linalg.solve(A, g)
+    return np.asarray(-lam * np.linalg.solve(A, g), np.float64)
 
 
 def inverse(H: Array) -> Array:
     """H^-1 for the small normal matrices here; the pseudo-inverse if H is singular."""
     try:
-        return np.linalg.inv(H)
+        return np.asarray(np.linalg.inv(H), np.float64)
     except np.linalg.LinAlgError:
-        return np.linalg.pinv(H)
+        return np.asarray(np.linalg.pinv(H), np.float64)
 
 
 def gauss_newton_estimate(H: Array, g: Array, noise_var: float) -> tuple[Array, Array, Array]:

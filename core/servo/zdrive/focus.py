@@ -44,8 +44,14 @@ class FocusDrive:
     steps onto it with an alternating dither that keeps sampling both sides.
     """
 
-    def __init__(self, gradient: GradientEnergyFeature, peak: FocusPeak, side: FocusSide, rule: StopRule,
-                 view_half_extent_m: float):
+    def __init__(
+        self,
+        gradient: GradientEnergyFeature,
+        peak: FocusPeak,
+        side: FocusSide,
+        rule: StopRule,
+        view_half_extent_m: float,
+    ):
         self.gradient, self.peak, self.side, self.rule = gradient, peak, side, rule
         self.tilt_tolerance_rad = aligned_tilt_rad(peak.dither_m, view_half_extent_m)
         self.z_peak: float | None = None
@@ -63,8 +69,9 @@ class FocusDrive:
         """z is driven by something else this iteration (the tilted-target hand-over)."""
         self.z_peak = None
 
-    def command(self, fit, meas: GradientEnergyMeasurement, noise_G: float, focus_h: float, iteration: int,
-                gains: Gains) -> ZCommand:
+    def command(
+        self, fit, meas: GradientEnergyMeasurement, noise_G: float, focus_h: float, iteration: int, gains: Gains
+    ) -> ZCommand:
         """z's target from ``meas`` (eqs. 18-21) or the focus-peak ``fit`` (:meth:`FocusPeak.fit`)."""
         peak = FocusPeak.with_std(fit, noise_G)
         m, step = self.gradient.m, gains.lam_z * gains.dt_s
@@ -88,9 +95,12 @@ class FocusDrive:
         """z is done once the fit is full, sure (``peak_converged_std_px``) and the stage
         (at focus coordinate ``focus_h``) sits on its peak within the dither and the noise."""
         rule = self.rule
-        done = (self.z_peak is not None and self.peak.full
-                and self.z_std * self.gradient.m <= rule.peak_converged_std_px
-                and abs(focus_h - self.z_peak) <= self.peak.dither_m + rule.noise_sigmas * self.z_std)
+        done = (
+            self.z_peak is not None
+            and self.peak.full
+            and self.z_std * self.gradient.m <= rule.peak_converged_std_px
+            and abs(focus_h - self.z_peak) <= self.peak.dither_m + rule.noise_sigmas * self.z_std
+        )
         return ZStatus(done, self.z_peak is not None)
 
     def sample(self, focus_h: float, meas: GradientEnergyMeasurement, remaining, unresolved) -> None:

@@ -42,9 +42,16 @@ class FocusPeak:
     places the peak of G.
     """
 
-    def __init__(self, model: DefocusModel, m_px_per_m: float, window: int = 20,
-                 sigma_max_px: float = 0.4, dither_px: float = 0.128, max_dither_m: float = 3.2e-6,
-                 scale_slope_per_m: float = 0.0):
+    def __init__(
+        self,
+        model: DefocusModel,
+        m_px_per_m: float,
+        window: int = 20,
+        sigma_max_px: float = 0.4,
+        dither_px: float = 0.128,
+        max_dither_m: float = 3.2e-6,
+        scale_slope_per_m: float = 0.0,
+    ):
         self.model, self.m = model, m_px_per_m
         self.scale_slope_per_m = scale_slope_per_m
         """s = d ln G / dz from the image scale (1/m, along the stage's z): see the class docstring."""

@@ -63,7 +63,7 @@ def test_plan_has_five_trials_per_microscope_and_seed():
 def _record(case: str, converged=True, iterations=50, z_um=0.01, **errors) -> dict:
     r = {"trial_id": f"m40-d100-s0-{case}", "box": "m40-d100", "start_index": 0, "converged": converged,
          "iterations": iterations, "stop_reason": "converged: ..." if converged else "max iterations (400) reached",
-         **{c: 0.0 for c in D.IVB_BOUNDS}}
+         **dict.fromkeys(D.IVB_BOUNDS, 0.0)}
     r["err_z_um"] = z_um
     r.update(errors)
     return r

@@ -109,7 +109,7 @@ def test_bad_input_is_a_value_error(specs, tmp_path):
 
 
 def test_parts_are_written_atomically_and_junk_is_ignored(tmp_path):
-    rec = {c: 0 for c in S.RECORD_COLUMNS} | {"trial_id": "b-00000-hybrid", "stop_reason": "x"}
+    rec = dict.fromkeys(S.RECORD_COLUMNS, 0) | {"trial_id": "b-00000-hybrid", "stop_reason": "x"}
     S.write_part(tmp_path, rec)
     assert [p.name for p in tmp_path.iterdir()] == ["b-00000-hybrid.json"]
     (tmp_path / ".tmp-abc.json").write_text('{"trial_id": "half-writ')
