@@ -8,15 +8,15 @@ feature, a :class:`ZCommand`; it returns stage pose rates q_dot (m/s, rad/s).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Literal, Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from core.geometry import twist_transform
+from core.servo.features.luminance import InteractionMode
 
 Array = NDArray[np.float64]
-InteractionMode = Literal["desired", "current", "mean"]
 
 
 @dataclass(frozen=True)
