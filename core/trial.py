@@ -14,6 +14,7 @@ from dataclasses import asdict, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from core.geometry import rotvec_from_rotation
 from core.hardware.microscope import (
@@ -212,10 +213,13 @@ class ServoRunner:
         return self.loop.step()
 
     def run(self) -> Iterator[IterationRecord]:
-        while not self.done:
-            rec = self.step()
-            if rec is not None:
-                yield rec
+        """Step to the end. numpy's BLAS is held to one thread meanwhile: its own threads beside
+        the loop's side-work thread made the iteration time bimodal on two cores."""
+        with threadpool_limits(1, user_api="blas"):
+            while not self.done:
+                rec = self.step()
+                if rec is not None:
+                    yield rec
 
     def pose_error(self) -> Array:
         """True pose error of the die now, camera frame: (x, y, z) µm and rotation vector in degrees."""
@@ -223,13 +227,15 @@ class ServoRunner:
 
     def summary(self) -> dict:
         keys = ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")
+        err = dict(zip(keys, (float(v) for v in self.pose_error())))
         return {
             "converged": self.converged,
+            "held_axes": {keys[i]: err[keys[i]] for i in self.loop.held_axes},
             "iterations": self.iteration,
             "stop_reason": self.stop_reason,
             "method": self.config.method,
             "scenario": self.config.scenario.name,
-            "final_error": dict(zip(keys, (float(v) for v in self.pose_error()))),
+            "final_error": err,
             "gains": asdict(self.gains),
         }
 

@@ -96,6 +96,8 @@ class ServoLoop:
         self.history, self.setpoint = TrialHistory(), Setpoint(stage)
         self.iteration, self.epoch, self.xy_coarse, self.converged = 0, 0, False, False
         self.stop_reason: str | None = None
+        self.held_axes: tuple[int, ...] = ()
+        """Axes the image could not resolve when the trial settled (held by the law, not converged)."""
         self.last_image: NDArray[np.uint8] | None = None
         self._predicted_dG = 0.0
 
@@ -277,7 +279,8 @@ class ServoLoop:
             self.peak.window += self.stop.rule.refine_iterations
         elif v is not None:
             self._stop(v.reason or "", v.converged)
-            if v.converged and self.drive.z_peak is not None:
+            self.held_axes = v.held
+            if v.settled and self.drive.z_peak is not None:
                 self.setpoint.shift_z(q, self.drive.z_peak - focus_h)  # onto the fitted peak, no dither
             return
         try:

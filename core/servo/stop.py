@@ -101,6 +101,11 @@ class Verdict:
     refine: bool = False
     reason: str | None = None
     converged: bool = False
+    """Every axis met its tolerance (or its noise)."""
+    settled: bool = False
+    """The steps settled: converged, or converged but for axes the image cannot resolve."""
+    held: tuple[int, ...] = ()
+    """Axes the law held (failed the observability gate) when the steps settled."""
 
 
 GO_ON = Verdict()
@@ -291,11 +296,19 @@ def verdict(
                 "compensation off, an occlusion, another sample?)"
             )
         refined = f" after {rule.refine_iterations} refining iterations" if rule.refine_iterations else ""
-        held = [AXES[i] for i in np.flatnonzero(~np.asarray(out.driven))]
-        unresolved = f"; {', '.join(held)} not resolved by the image (held, not driven)" if held else ""
+        held = tuple(int(i) for i in np.flatnonzero(~np.asarray(out.driven)))
+        if held:
+            names = ", ".join(AXES[i] for i in held)
+            return Verdict(
+                reason=f"settled, not converged: {names} not resolved by the image (held, not driven); the "
+                f"remaining error is within tolerance or noise on every other axis{refined}",
+                settled=True,
+                held=held,
+            )
         return Verdict(
-            reason=f"converged: remaining error within tolerance or noise on every axis{refined}{unresolved}",
+            reason=f"converged: remaining error within tolerance or noise on every axis{refined}",
             converged=True,
+            settled=True,
         )
     if policy.diverging(eI, reference_version):
         return Verdict(reason=f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")

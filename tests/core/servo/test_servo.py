@@ -244,16 +244,25 @@ def test_a_far_perspective_centre_stops_on_the_dithered_estimates_own_scatter():
 
 
 @pytest.mark.parametrize("m_px_per_m", [3e3, 10e3])
-def test_a_convergence_with_held_axes_says_which(m_px_per_m):
+def test_a_trial_that_settles_with_held_axes_is_not_converged_and_says_which(m_px_per_m):
     """At a 0.6 m perspective centre the image does not resolve the tilt (without the focus
-    wobble): the held axes count as done, and the reason names them. (At 10 px/mm the biased
-    mean of the held rx estimate kept the trial hovering until iteration 177, seed 0, and seed
-    1 to the iteration limit.)"""
+    wobble): the trial settles in good time, but ``converged`` is false, the reason names the
+    held axes and the summary lists them with their true errors."""
     cfg = scenario_config("paper-6dof", defocus_px_per_m=m_px_per_m, projection_distance_m=0.6).updated(
-                  max_iterations=150)
-    runner = _converged_run(cfg)
-    assert runner.stop_reason.endswith("; rx, ry not resolved by the image (held, not driven)")
-    assert runner.iteration < 100
+        max_iterations=150
+    )
+    runner = ServoRunner(cfg)
+    list(runner.run())
+    assert not runner.converged and runner.iteration < 100
+    assert runner.stop_reason.startswith("settled, not converged: rx, ry not resolved by the image")
+    summary = runner.summary()
+    assert summary["converged"] is False and set(summary["held_axes"]) == {"rx_deg", "ry_deg"}
+    assert summary["held_axes"]["rx_deg"] == summary["final_error"]["rx_deg"]
+
+
+def test_a_converged_trial_holds_no_axis():
+    runner = _converged_run(scenario_config("paper-compare", max_iterations=150))
+    assert runner.summary()["held_axes"] == {} and runner.stop_reason.startswith("converged:")
 
 
 def test_focus_height_follows_the_viewed_point_not_the_stage_z():
@@ -519,19 +528,19 @@ def test_hybrid_converges_with_a_deeper_depth_of_field():
     assert abs(err["rx_deg"]) < 0.027 and abs(err["ry_deg"]) < 0.036 and abs(err["rz_deg"]) < 0.003
 
 
-def test_hybrid_converges_with_a_far_perspective_centre():
+def test_hybrid_settles_with_a_far_perspective_centre():
     """Perspective centre 0.6 m above the focal plane, m = 6.5 px/mm. The image resolves rx, ry
-    to ~0.06° only (above the law's 0.05° gate), so the focus-peak samples' alignment test
-    skips them (a 0.01° test on them would never pass and z would never settle), and the
-    dither's cap scales with the distance: 19.2 µm keeps the same 1e-5-scale image change as
-    3.2 µm at 0.1 m, and samples more of G's flat peak."""
+    to ~0.06° only (above the law's 0.05° gate): the trial settles with them held (so it is
+    not "converged"), the focus-peak samples' alignment test skips them, and the dither's cap
+    scales with the distance (19.2 µm keeps the same 1e-5-scale image change as 3.2 µm at 0.1 m)."""
     config = scenario_config("paper-compare", defocus_px_per_m=6.5e3, projection_distance_m=0.6)
     runner = ServoRunner(config)
     assert runner.microscope.config.optics.projection_distance_m == 0.6
     assert runner.loop.peak.dither_m == pytest.approx(19.2e-6)  # 0.128 px would be 19.7 µm
     list(runner.run())
     summary = runner.summary()
-    assert summary["converged"], summary["stop_reason"]
+    assert summary["stop_reason"].startswith("settled, not converged: rx, ry"), summary["stop_reason"]
+    assert not summary["converged"] and set(summary["held_axes"]) == {"rx_deg", "ry_deg"}
     err = summary["final_error"]
     assert abs(err["z_um"]) < 0.3 and abs(err["x_um"]) < 0.1 and abs(err["y_um"]) < 0.1
 
