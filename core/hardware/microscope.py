@@ -132,6 +132,33 @@ def _noise_bank(seed: int) -> NDArray[np.float32]:
     return np.random.Generator(np.random.SFC64(seed)).standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
 
 
+def mip_levels(
+    texture: NDArray[np.float32], texels_per_px: float, background: float, levels: int = MIP_LEVELS
+) -> list[NDArray[np.float32] | None] | None:
+    """Area-averaged copies of the texture, texel 2^k of the original at index k (k >= 1;
+    the texture padded with background to a multiple of 2^levels so every level halves
+    exactly), or None where the pixel is not 2, 4, 8 ... texels."""
+    if texels_per_px < 2 or not math.log2(texels_per_px).is_integer():
+        return None
+    step = 2**levels
+    h, w = texture.shape
+    padded = np.full((-(-h // step) * step, -(-w // step) * step), background, np.float32)
+    padded[:h, :w] = texture
+    mips: list[NDArray[np.float32] | None] = [None]
+    level = padded
+    for _ in range(levels):
+        level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        mips.append(level)
+    return mips
+
+
+def prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
+    sigma_tex = o.sigma_optics_px * o.pixel_m / die.texel_m
+    return cv2.GaussianBlur(
+        np.ascontiguousarray(die.albedo, np.float32), (0, 0), sigma_tex, borderType=cv2.BORDER_REFLECT
+    )
+
+
 class SimulatedMicroscope:
     """Renders the die carried by the stage: pose in, 8-bit grey image out.
 
@@ -149,9 +176,9 @@ class SimulatedMicroscope:
         self.pivot_m = np.asarray(pivot_m, float)
         o = config.optics
         self.width, self.height = o.width_px, o.height_px
-        self._texture = self._prefiltered_texture(die, o)
+        self._texture = prefiltered_texture(die, o)
         self._texels_per_px = o.pixel_m / die.texel_m
-        self._mips = self._mip_levels(self._texture, self._texels_per_px, o.background_albedo)
+        self._mips = mip_levels(self._texture, self._texels_per_px, o.background_albedo)
         lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
         self._max_laplacian = float(np.max(np.abs(lap))) * self._texels_per_px**2
         """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
@@ -175,33 +202,6 @@ class SimulatedMicroscope:
         self.K = self.camera_model.K
         grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
-
-    @staticmethod
-    def _mip_levels(
-        texture: NDArray[np.float32], texels_per_px: float, background: float, levels: int = MIP_LEVELS
-    ) -> list[NDArray[np.float32] | None] | None:
-        """Area-averaged copies of the texture, texel 2^k of the original at index k (k >= 1;
-        the texture padded with background to a multiple of 2^levels so every level halves
-        exactly), or None where the pixel is not 2, 4, 8 ... texels."""
-        if texels_per_px < 2 or not math.log2(texels_per_px).is_integer():
-            return None
-        step = 2**levels
-        h, w = texture.shape
-        padded = np.full((-(-h // step) * step, -(-w // step) * step), background, np.float32)
-        padded[:h, :w] = texture
-        mips: list[NDArray[np.float32] | None] = [None]
-        level = padded
-        for _ in range(levels):
-            level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
-            mips.append(level)
-        return mips
-
-    @staticmethod
-    def _prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
-        sigma_tex = o.sigma_optics_px * o.pixel_m / die.texel_m
-        return cv2.GaussianBlur(
-            np.ascontiguousarray(die.albedo, np.float32), (0, 0), sigma_tex, borderType=cv2.BORDER_REFLECT
-        )
 
     # -- geometry ------------------------------------------------------------------------
     def die_in_camera(self, q: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -67,6 +67,20 @@ class Features:
         return self.ete / self.e.size
 
 
+def iteration_record(
+    iteration: int, q: Array, out: ControlOutput, f: Features, side: float, observer: Observer | None, times
+) -> IterationRecord:
+    """The record of one iteration; the true error and the light level where an observer gives them."""
+    truth = tuple(observer.pose_error(q)) if observer is not None else NO_TRUTH
+    light = observer.light_level if observer is not None else math.nan
+    t0, t1, t2, t3 = times
+    ms = ((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3)
+    m = f.meas
+    return IterationRecord(
+        iteration, tuple(out.q_dot), truth, f.eI, abs(m.e_G), m.G, m.sigma_px, side, light, *ms, tuple(q)
+    )
+
+
 def _inline(fn, *args) -> Future:
     future: Future = Future()
     future.set_result(fn(*args))
@@ -168,25 +182,10 @@ class ServoLoop:
         out = self._control(f, image, q, focus_h, fit)
         t3 = time.perf_counter()
         self.last_image = image
-        obs = self.observer
-        rec = IterationRecord(
-            self.iteration,
-            tuple(out.q_dot),
-            tuple(obs.pose_error(q) if obs else NO_TRUTH),
-            f.eI,
-            abs(f.meas.e_G),
-            f.meas.G,
-            f.meas.sigma_px,
-            self.side.side,
-            obs.light_level if obs else math.nan,
-            (t1 - t0) * 1e3,
-            (t2 - t1) * 1e3,
-            (t3 - t2) * 1e3,
-            tuple(q),
-        )
+        rec = iteration_record(self.iteration, q, out, f, self.side.side, self.observer, (t0, t1, t2, t3))
         self.history.append(rec, self.epoch)
-        if obs is not None:
-            self.history.trajectory.append(obs.sample_position(q))
+        if self.observer is not None:
+            self.history.trajectory.append(self.observer.sample_position(q))
         self.iteration += 1
         self._act(out, f, q, focus_h)
         return rec
