@@ -113,6 +113,8 @@ class ServoLoop:
         self.held_axes: tuple[int, ...] = ()
         """Axes the image could not resolve when the trial settled (held by the law, not converged)."""
         self.last_image: NDArray[np.uint8] | None = None
+        self.smoothing = CoarseToFine(0.0, calibration)
+        self._started = False
         self._predicted_dG = 0.0
 
     def teach(self) -> None:
@@ -131,6 +133,8 @@ class ServoLoop:
         self.drive = FocusDrive(self.gradient, self.peak, self.side, rule, half_view_m)
         self.stop.restart()
         self.converged = False
+        if self._started:  # a new target mid-trial: coarse to fine again, as from a start
+            self.smoothing = CoarseToFine(float(law.initial_smoothing_px), c)
         if self.observer is not None:
             self.observer.taught(ref.pose)
 
@@ -138,6 +142,7 @@ class ServoLoop:
         """At the start pose: the focus side's prior is the side of mid-travel the start is on."""
         self.side = self.drive.side = FocusSide(initial=1.0 if self.stage.pose()[2] >= 0 else -1.0)
         self.smoothing = CoarseToFine(float(self.config.initial_smoothing_px), self.calibration)
+        self._started = True
 
     def noise_variance(self, grey: float) -> float:
         return self.calibration.noise.variance(grey)

@@ -79,8 +79,13 @@ class BoxStage:
 @pytest.fixture(scope="module")
 def recorded():
     """A short 320 x 240 hybrid trial on the simulated rig, every frame it grabbed kept."""
-    cfg = scenario_config("paper-6dof", width_px=320, height_px=240, max_iterations=40,
-                          start_offset=offsets_from_um_deg((40, -30, 300, 0.05, 0, 0.5)))
+    cfg = scenario_config(
+        "paper-6dof",
+        width_px=320,
+        height_px=240,
+        max_iterations=40,
+        start_offset=offsets_from_um_deg((40, -30, 300, 0.05, 0, 0.5)),
+    )
     runner = ServoRunner(cfg, one_core=True)
     camera = RecordingCamera(runner.loop.camera)
     runner.loop.camera = camera
@@ -104,8 +109,9 @@ def test_the_loop_runs_on_replayed_frames_and_a_stage_of_its_own(recorded):
     assert len(records) > 10
     stage = BoxStage(runner.stage.pivot)
     stage.move_to(np.asarray(cfg.desired, float))
-    loop = ServoLoop(ReplayCamera(frames), stage, ideal_calibration(runner.microscope), cfg.law, cfg.stop,
-                     cfg.max_iterations)
+    loop = ServoLoop(
+        ReplayCamera(frames), stage, ideal_calibration(runner.microscope), cfg.law, cfg.stop, cfg.max_iterations
+    )
     loop.teach()
     stage.move_to(cfg.start)
     loop.start()
@@ -114,8 +120,13 @@ def test_the_loop_runs_on_replayed_frames_and_a_stage_of_its_own(recorded):
         replayed.append(loop.step())
     assert len(replayed) == len(records) and loop.stop_reason == runner.stop_reason
     for a, b in zip(replayed, records):
-        assert (a.v, a.eI_per_pixel, a.G_per_pixel, a.sigma_px, a.pose) == (b.v, b.eI_per_pixel, b.G_per_pixel,
-                                                                            b.sigma_px, b.pose)
+        assert (a.v, a.eI_per_pixel, a.G_per_pixel, a.sigma_px, a.pose) == (
+            b.v,
+            b.eI_per_pixel,
+            b.G_per_pixel,
+            b.sigma_px,
+            b.pose,
+        )
         assert all(math.isnan(v) for v in a.error_um_deg) and math.isnan(a.light_level)
 
 
@@ -126,10 +137,36 @@ def test_a_wrong_calibration_changes_the_decisions(recorded):
     stage = BoxStage(runner.stage.pivot)
     stage.move_to(np.asarray(cfg.desired, float))
     calibration = ideal_calibration(runner.microscope)
-    loop = ServoLoop(ReplayCamera(frames), stage, replace(calibration, m_px_per_m=0.8 * calibration.m_px_per_m),
-                     cfg.law, cfg.stop, cfg.max_iterations)
+    loop = ServoLoop(
+        ReplayCamera(frames),
+        stage,
+        replace(calibration, m_px_per_m=0.8 * calibration.m_px_per_m),
+        cfg.law,
+        cfg.stop,
+        cfg.max_iterations,
+    )
     loop.teach()
     stage.move_to(cfg.start)
     loop.start()
     first = [loop.step() for _ in range(5)]
     assert any(a.v != b.v for a, b in zip(first, records))
+
+
+def test_a_target_changed_mid_trial_converges_about_as_fast_as_a_fresh_start():
+    """+100 µm in x at iteration 32 of paper-6dof: the new target is reached in about the
+    iterations a fresh trial from the same pose needs (the coarse-to-fine smoothing restarts;
+    without that it took 140 against 66)."""
+    runner = ServoRunner(scenario_config("paper-6dof"))
+    for _ in range(32):
+        runner.step()
+    here = runner.stage.pose()
+    target = np.asarray(runner.config.desired, float) + np.array([100e-6, 0, 0, 0, 0, 0])
+    runner.set_desired(target)
+    k0 = runner.iteration
+    list(runner.run())
+    assert runner.converged, runner.stop_reason
+    fresh = ServoRunner(scenario_config("paper-6dof", desired=tuple(target), start_offset=tuple(here - target)))
+    list(fresh.run())
+    assert fresh.converged
+    assert runner.iteration - k0 <= 1.25 * fresh.iteration + 5, (runner.iteration - k0, fresh.iteration)
+    assert abs(runner.summary()["final_error"]["x_um"]) < 0.1
