@@ -28,10 +28,16 @@ RUNNER = (
 
 
 def bench(checkout: Path, repeat: int) -> dict[str, float]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           "PYTHONPATH": str(checkout)}
-    out = subprocess.run([sys.executable, "-c", RUNNER, str(repeat)], cwd=checkout, env=env, check=True,
-                         capture_output=True, text=True).stdout
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "PYTHONPATH": str(checkout),
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", RUNNER, str(repeat)], cwd=checkout, env=env, check=True, capture_output=True, text=True
+    ).stdout
     result = json.loads(out.strip().splitlines()[-1])
     return {size: r["total_ms"] for size, r in result.items()}
 

@@ -40,9 +40,18 @@ def measure(workers: int, trials: int, max_iterations: int, seed: int = 0) -> di
         wall = time.perf_counter() - t0
     busy = sum(r["elapsed_s"] for r in res.records)
     cpu = sum(r["cpu_s"] for r in res.records)
-    return {"workers": workers, "trials": len(specs), "wall_s": wall, "trials_per_s": len(specs) / wall,
-            "trial_s_mean": busy / len(specs), "trial_cpu_s_mean": cpu / len(specs), "iterations": sum(r["iterations"] for r in res.records), "load_before": load,
-            "load_after": os.getloadavg()[0], "cpus": os.cpu_count()}
+    return {
+        "workers": workers,
+        "trials": len(specs),
+        "wall_s": wall,
+        "trials_per_s": len(specs) / wall,
+        "trial_s_mean": busy / len(specs),
+        "trial_cpu_s_mean": cpu / len(specs),
+        "iterations": sum(r["iterations"] for r in res.records),
+        "load_before": load,
+        "load_after": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,16 +76,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(rows))
     else:
-        print(f"best of {max(1, args.repeat)} interleaved rounds; {rows[0]['trials']} trials each, "
-              f"iteration cap {args.max_iter}")
-        print(f"{'workers':>7} {'wall s':>7} {'trials/s':>9} {'s/trial':>8} {'cpu s/trial':>11} {'speed-up':>8}"
-              f"  load avg before/after ({rows[0]['cpus']} CPUs)")
+        print(
+            f"best of {max(1, args.repeat)} interleaved rounds; {rows[0]['trials']} trials each, "
+            f"iteration cap {args.max_iter}"
+        )
+        print(
+            f"{'workers':>7} {'wall s':>7} {'trials/s':>9} {'s/trial':>8} {'cpu s/trial':>11} {'speed-up':>8}"
+            f"  load avg before/after ({rows[0]['cpus']} CPUs)"
+        )
         for r in rows:
-            print(f"{r['workers']:>7} {r['wall_s']:>7.2f} {r['trials_per_s']:>9.3f} {r['trial_s_mean']:>8.3f} "
-                  f"{r['trial_cpu_s_mean']:>11.3f} {r['speedup']:>7.2f}x  {r['load_before']:.2f}/{r['load_after']:.2f}")
-        print("s/trial: mean wall time of a trial on its worker; cpu s/trial: its CPU time. When s/trial grows "
-              "with the worker count but cpu s/trial does not, the workers are waiting for a CPU (each other "
-              "or other load on the machine).")
+            print(
+                f"{r['workers']:>7} {r['wall_s']:>7.2f} {r['trials_per_s']:>9.3f} {r['trial_s_mean']:>8.3f} "
+                f"{r['trial_cpu_s_mean']:>11.3f} {r['speedup']:>7.2f}x  {r['load_before']:.2f}/{r['load_after']:.2f}"
+            )
+        print(
+            "s/trial: mean wall time of a trial on its worker; cpu s/trial: its CPU time. When s/trial grows "
+            "with the worker count but cpu s/trial does not, the workers are waiting for a CPU (each other "
+            "or other load on the machine)."
+        )
     return 0
 
 

@@ -25,9 +25,17 @@ import tempfile
 import time
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--enable-unsafe-swiftshader"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
 
 FRAME_COUNTER_JS = """(label) => {
   const text = [...document.querySelectorAll('p')].find(e => e.textContent.trim() === label);
@@ -75,14 +83,22 @@ def run(seconds: float, presses: int) -> dict:
     load_before = os.getloadavg()[0]
     steal0, total0 = cpu_ticks()
     try:
-        app = build_app(server, AppSettings(lab=LabSettings(scenario="paper-compare", iterations_per_s=None,
-                                                             max_iterations=10**7, stop_rule=never)))
+        app = build_app(
+            server,
+            AppSettings(
+                lab=LabSettings(scenario="paper-compare", iterations_per_s=None, max_iterations=10**7, stop_rule=never)
+            ),
+        )
         lab = app.lab
         lab.wait_for(lambda s: s.z_sweep is not None and s.busy is None, 30)
         with sync_playwright() as pw:
-            ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(prefix="hvslab-bench-"),
-                                                        executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
-                                                        viewport={"width": 1400, "height": 900})
+            ctx = pw.chromium.launch_persistent_context(
+                tempfile.mkdtemp(prefix="hvslab-bench-"),
+                executable_path=CHROMIUM,
+                headless=True,
+                args=CHROMIUM_ARGS,
+                viewport={"width": 1400, "height": 900},
+            )
             try:
                 page = ctx.pages[0] if ctx.pages else ctx.new_page()
                 page.goto(f"http://127.0.0.1:{server.get_port()}")
@@ -108,15 +124,26 @@ def run(seconds: float, presses: int) -> dict:
                 # 2. The steady state: iterations and frames over a fixed window, flat out, then at
                 # the lab's default real-time cap (25/s: the core's dt = 40 ms).
                 def window():
-                    s0, f0, p0, t0 = lab.snapshot(), page.evaluate("window.__hvslabFrames.loads"), \
-                        app.presenter.frames, time.monotonic()
+                    s0, f0, p0, t0 = (
+                        lab.snapshot(),
+                        page.evaluate("window.__hvslabFrames.loads"),
+                        app.presenter.frames,
+                        time.monotonic(),
+                    )
                     time.sleep(seconds)
-                    s1, f1, p1, t1 = lab.snapshot(), page.evaluate("window.__hvslabFrames.loads"), \
-                        app.presenter.frames, time.monotonic()
-                    new = s1.records[len(s0.records):]
+                    s1, f1, p1, t1 = (
+                        lab.snapshot(),
+                        page.evaluate("window.__hvslabFrames.loads"),
+                        app.presenter.frames,
+                        time.monotonic(),
+                    )
+                    new = s1.records[len(s0.records) :]
                     core_ms.extend(r.render_ms + r.features_ms + r.control_ms for r in new)
-                    return ((len(s1.record_times) - len(s0.record_times)) / (t1 - t0), (f1 - f0) / (t1 - t0),
-                            (p1 - p0) / (t1 - t0))
+                    return (
+                        (len(s1.record_times) - len(s0.record_times)) / (t1 - t0),
+                        (f1 - f0) / (t1 - t0),
+                        (p1 - p0) / (t1 - t0),
+                    )
 
                 core_ms: list[float] = []
                 steady, frames, pushed = window()
@@ -143,8 +170,9 @@ def run(seconds: float, presses: int) -> dict:
                         lab.post(SetSpeed(None))
                         time.sleep(0.5)
                     before = float(light.get_attribute("aria-valuenow"))
-                    key, target = ("ArrowLeft", round(before - 0.01, 2)) if k % 2 else \
-                        ("ArrowRight", round(before + 0.01, 2))
+                    key, target = (
+                        ("ArrowLeft", round(before - 0.01, 2)) if k % 2 else ("ArrowRight", round(before + 0.01, 2))
+                    )
                     light.focus()
                     pressed = time.monotonic()
                     light.press(key)
@@ -202,23 +230,33 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(r))
         return 0
-    print(f"servo iterations/s at {r['image']} with one browser: {r['iterations_per_s_steady']:.1f} holding the "
-          f"target, {r['iterations_per_s_transient']:.1f} over the first 40 iterations (goal >= 50); the core's "
-          f"render+features+control took {r['core_ms_per_iteration_steady']:.1f} ms per iteration (median)")
-    print(f"image frames/s received by the browser: {r['frames_per_s_browser']:.1f} with the servo flat out, "
-          f"{r['frames_per_s_browser_capped']:.1f} at the real-time cap of 25 it/s "
-          f"({r['iterations_per_s_capped']:.1f} it/s) (goal >= 20; the server pushed "
-          f"{r['frames_pushed_per_s_server']:.1f} and {r['frames_pushed_per_s_server_capped']:.1f}/s)")
-    print(f"slider -> servo delay: median {r['slider_to_servo_ms_median']:.0f} ms, max {r['slider_to_servo_ms_max']:.0f} ms "
-          f"over {a.presses} presses; median {r['slider_to_servo_ms_median_capped']:.0f} ms at 25 it/s, "
-          f"{r['slider_to_servo_ms_median_flat_out']:.0f} ms flat out (goal < 100 ms)")
+    print(
+        f"servo iterations/s at {r['image']} with one browser: {r['iterations_per_s_steady']:.1f} holding the "
+        f"target, {r['iterations_per_s_transient']:.1f} over the first 40 iterations (goal >= 50); the core's "
+        f"render+features+control took {r['core_ms_per_iteration_steady']:.1f} ms per iteration (median)"
+    )
+    print(
+        f"image frames/s received by the browser: {r['frames_per_s_browser']:.1f} with the servo flat out, "
+        f"{r['frames_per_s_browser_capped']:.1f} at the real-time cap of 25 it/s "
+        f"({r['iterations_per_s_capped']:.1f} it/s) (goal >= 20; the server pushed "
+        f"{r['frames_pushed_per_s_server']:.1f} and {r['frames_pushed_per_s_server_capped']:.1f}/s)"
+    )
+    print(
+        f"slider -> servo delay: median {r['slider_to_servo_ms_median']:.0f} ms, max {r['slider_to_servo_ms_max']:.0f} ms "
+        f"over {a.presses} presses; median {r['slider_to_servo_ms_median_capped']:.0f} ms at 25 it/s, "
+        f"{r['slider_to_servo_ms_median_flat_out']:.0f} ms flat out (goal < 100 ms)"
+    )
     if r["callback_to_servo_ms_median"] is not None:
-        print(f"  of which server side (the slider's callback on the server -> the servo using the value): "
-              f"median {r['callback_to_servo_ms_median']:.0f} ms, max {r['callback_to_servo_ms_max']:.0f} ms; "
-              "the rest is the browser handling the key press")
-    print(f"machine: {r['cpus']} CPUs, 1-min load average {r['load_average_1min_before']:.1f} before, "
-          f"{r['load_average_1min_after']:.1f} after (the benchmark itself adds about 3-4); "
-          f"{r['cpu_steal_percent']:.0f}% of the CPU time was stolen by the hypervisor")
+        print(
+            f"  of which server side (the slider's callback on the server -> the servo using the value): "
+            f"median {r['callback_to_servo_ms_median']:.0f} ms, max {r['callback_to_servo_ms_max']:.0f} ms; "
+            "the rest is the browser handling the key press"
+        )
+    print(
+        f"machine: {r['cpus']} CPUs, 1-min load average {r['load_average_1min_before']:.1f} before, "
+        f"{r['load_average_1min_after']:.1f} after (the benchmark itself adds about 3-4); "
+        f"{r['cpu_steal_percent']:.0f}% of the CPU time was stolen by the hypervisor"
+    )
     return 0
 
 
