@@ -46,14 +46,12 @@ class StopRule:
     """Divergence by defocus: over the last ``drift_window`` iterations the stage's z moved one
     way by more than ``drift_min_um`` and G (eq. 17) fell by more than ``drift_G_drop`` (the
     means of the window's first and last tenths). The intensity-only law from the paper-compare
-    start drifts away from focus that way, ever faster (0.7 to 2.8 µm per iteration)."""
+    start drifts away from focus that way, ever faster."""
     residual_ratio: float = 1.25
     """Convergence also needs e_I^2 per pixel within this factor of what the sensor noise explains
-    at a perfect match (:meth:`ServoRunner._residual_ratio`): 0.83-1.00 in 25 converged trials
-    measured (noise 0-5, light steps, tilted and off-home targets, other microscopes), lower
-    where clipped pixels are left out. Above it the law has settled on a biased point and the
-    trial stops as stalled: with light compensation off, a light step to 0.95 left 13.9x with
-    rx 0.33 deg off, and one to 0.99 left 1.49x with rx 0.058 deg off."""
+    at a perfect match (:func:`residual_ratio`), which converged trials keep to about 1 or
+    below. Above it the law has settled on a biased point (as after a light step with light
+    compensation off) and the trial stops as stalled."""
     max_iterations: int = 400
     """Iterations after which an unconverged trial stops."""
     refine_iterations: int = 24
@@ -65,11 +63,11 @@ class StopRule:
     samples too, so z is averaged alike."""
     dither_px: float = 0.128
     """Focus-peak z dither (px of blur; 3.2 µm at m = 40 px/mm, and at most 3.2e-5 of the
-    projection distance, see :class:`core.servo.features.FocusPeak`). The wider it is, the surer the
-    fit of the peak (at 0.128 px about 4x surer than at 0.016 px), but what the hybrid law's
-    decoupling leaves of its alternating image scaling needs the refinement phase's lam/8 to
-    average out of the tilt: with ``refine_iterations`` = 0 the runner uses at most
-    :data:`UNREFINED_DITHER_PX` (see :attr:`focus_dither_px`)."""
+    projection distance, see :class:`core.servo.zdrive.peak.FocusPeak`). The wider it is, the
+    surer the fit of the peak, but what the hybrid law's decoupling leaves of its alternating
+    image scaling needs the refinement phase's lam/8 to average out of the tilt: with
+    ``refine_iterations`` = 0 the runner uses at most :data:`UNREFINED_DITHER_PX` (see
+    :attr:`focus_dither_px`)."""
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:

@@ -33,8 +33,8 @@ def coarse_match(
     ``max_fraction`` of each side, and the correlation at ``candidate`` (du, dv).
 
     The overlap's window sums (of each image, its square and the cross term) come from
-    zero-padded FFTs, so the whole search costs a few FFTs of twice the size. Whitened phase
-    correlation, tried first, failed on blurred frames (the README's basin).
+    zero-padded FFTs, so the whole search costs a few FFTs of twice the size. Not whitened
+    phase correlation: that fails on blurred frames.
     """
     c = np.asarray(current, np.float64)
     r = np.asarray(reference, np.float64)

@@ -56,8 +56,8 @@ def defocus_laplacian(reference: NDArray, m_px_per_m: float, border: int) -> NDA
     dI/dZ = m^2 (Z - Z_f) Laplacian(I) (the optics' own blur adds to sigma^2 in quadrature).
 
     The Laplacian is the 5-point stencil, in float64: the 7-tap derivative filter applied twice
-    passes 2 % of it at w = 2 rad/px, and on the die's pixel-scale texture the image then
-    changed 2.6x as fast with z as modelled, which the LM law's lam dt = 0.8 overshoots.
+    passes 2 % of it at w = 2 rad/px, so on the die's pixel-scale texture the image would change
+    faster with z than modelled, and the LM law would overshoot.
     """
     laplacian = cv2.Laplacian(np.asarray(reference, np.float64), cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REFLECT)
     return m_px_per_m**2 * crop(laplacian, border).ravel()

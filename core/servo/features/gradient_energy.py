@@ -99,10 +99,9 @@ class GradientEnergyFeature:
 
         Clipping flattens the gradient inside bright regions and sharpens it at their edges,
         and the clipped share follows the light, so G over the whole frame would move with the
-        light and fall short of G* at focus (at light 2, 42 % of the die clips and G stayed
-        under G* by 24 %: the focus peak was never sampled). G and G* are taken over the
-        pixels at least 3 px (the filter's reach) from a clipped one, and G is reported as
-        G* times their ratio.
+        light and, where much of the die clips, fall short of G* at focus: the focus peak would
+        never be sampled. G and G* are taken over the pixels at least 3 px (the filter's reach)
+        from a clipped one, and G is reported as G* times their ratio.
         """
         r = len(DERIVATIVE_TAPS) // 2
         clipped = (roi >= 255).astype(np.uint8)

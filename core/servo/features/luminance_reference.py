@@ -69,11 +69,9 @@ class PhotometricFeature:
         """L^T of the measured z response, in the desired mode against I* itself (else None).
 
         The hybrid law takes the known z offset's share out of L^T e before its 5-axis solve
-        (:meth:`core.servo.control.HybridLaw.compute`). L_I's vz column predicts that share only
-        roughly: on the die's pixel-scale texture the rendered image moved 1.0-2.5x as much per
-        axis, so the rest of the focus dither leaked into x, y and the tilts, alternating with it
-        (±0.02° in rx at home, ±0.07° in ry 3 mm off, measured), which is what the refinement
-        phase had to average out."""
+        (:meth:`core.servo.laws.hybrid.HybridLaw.compute`). L_I's vz column predicts that share
+        only roughly on the die's pixel-scale texture, so the rest of the focus dither would leak
+        into x, y and the tilts, alternating with it, for the refinement phase to average out."""
         if self._z_response is None or self.mode != "desired" or self.blur_px != 0.0:
             return None
         if self._z_response_Lte is None or self._z_response_Lte[0] != self.reference_version:
@@ -89,8 +87,7 @@ class PhotometricFeature:
         change of each pixel's blur is far larger. Applies while the reference is I* itself
         (no added blur or smoothing). ``laplacian_source``: other frames of the reference
         scene for the Laplacian. Its centre tap correlates I*'s own noise with e = I - I*, which
-        biased the law's fixed point (0.2 µm in z, 0.028° in rx at a 1.5° rx target); frames
-        with independent noise do not.
+        biases the law's fixed point; frames with independent noise do not.
         """
         self.defocus_plane = plane
         self._laplacian_source = None if laplacian_source is None else np.asarray(laplacian_source, np.float32)
@@ -228,7 +225,7 @@ class PhotometricFeature:
         self._wobble_m = float(m_px_per_m)
         self._wobble = None
         if self.blur_px == 0.0:
-            self._wobble_terms()  # now, at teaching, not as a ~0.1 s pause mid-trial
+            self._wobble_terms()  # now, at teaching, not as a pause mid-trial
 
     def _wobble_terms(self) -> tuple | None:
         """(B^T, L^T B, B^T B, L^T A, B^T A) for the reference as it is (sharp, desired mode), else
@@ -249,7 +246,7 @@ class PhotometricFeature:
             B = (A[:, None] * rates).astype(np.float32)
             L = np.asarray(self.L_desired, np.float64)
             B64 = B.astype(np.float64)
-            # B transposed: B^T e as six contiguous dot products, half the time of e @ B.
+            # B transposed: B^T e as six contiguous dot products, faster than e @ B.
             self._wobble = (np.ascontiguousarray(B.T), L.T @ B64, gram(B), L.T @ A, B64.T @ A)
         return self._wobble
 
@@ -269,14 +266,10 @@ class PhotometricFeature:
         the image barely shows it (keystone ~ tilt x h / Z). But offset from focus by the
         dither, a tilt theta blurs one side of the view and sharpens the other: the blur
         variance m^2 (offset + theta x)^2 has the cross term 2 m^2 offset theta x, first order
-        in theta and flipping with the dither, which B carries. On renders at Z = 0.6 m and
-        ±3.2 µm, the least-squares tilt from L_I alone was 0.003-0.055° for a true 0.02°, and
-        with B 0.020-0.023° (ry within 0.0014° of 0).
+        in theta and flipping with the dither, which B carries and L_I alone misreads.
 
         The offset's own blur, (offset^2 / 2) A by the heat equation, is taken out of e, since
-        B^T of it flips with the dither too. (With the renderer's uniform-blur shortcut still
-        on, rx had rocked by ±0.005° in step with the dither: paper-6dof seeds 0-29, median
-        |rx| 0.0052° against 0.0012° without B; ``Optics.per_pixel_small_blur`` ended that.)"""
+        B^T of it flips with the dither too."""
         terms = self._wobble_terms()
         assert terms is not None, "the wobble term needs the reference's source frames (set_wobble_source)"
         _, cross, BtB, LtA, BtA = terms

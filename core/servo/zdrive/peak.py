@@ -34,10 +34,9 @@ class FocusPeak:
 
     The same image scale moves G itself: a die nearer the lens is magnified, its gradients per
     pixel are smaller, and G(z) is the defocus peak times 1 + s (z - z0), s = d ln G / dz from
-    the scale alone (-1.75/Z for G on this die, -1.38/Z once light compensation has rescaled
-    it by the view's mean grey, which the scale moves too). So G peaks not at focus but
-    s / (2 k m^2) below it (k the peak's curvature in sigma^2): for raw G 0.007 µm at m = 40
-    px/mm, Z = 0.1 m, and 0.12 µm at m = 10 px/mm. With ``scale_slope_per_m`` = s the fit
+    the scale alone (of order -1/Z; light compensation changes it, since the scale moves the
+    view's mean grey too). So G peaks not at focus but s / (2 k m^2) below it (k the peak's
+    curvature in sigma^2), more so at a small m. With ``scale_slope_per_m`` = s the fit
     places z0 at focus (sigma = 0, where I* was taken sharp: paper Sec. III-B); with 0 it
     places the peak of G.
     """
