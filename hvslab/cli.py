@@ -172,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="save every trial's records there as it runs, one CSV + JSON per trial (default: ./hvslab-records)",
     )
     w.add_argument("--no-records", action="store_true", help="keep the records in memory only")
+    w.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="another web origin (e.g. http://lab.example:8000) whose pages may drive the lab; "
+        "the page's own origin always may (repeatable)",
+    )
 
     from hvslab.studies import (
         add_dof_study_parser,
@@ -379,7 +387,10 @@ def cmd_serve(args) -> int:
                 "use another folder or --no-records"
             ) from None
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
-    serve(host=args.host, port=args.port, settings=settings)
+    for origin in args.allow_origin:
+        if not origin.startswith(("http://", "https://")):
+            raise UsageError(f"--allow-origin {origin}: an origin is http://HOST[:PORT] or https://HOST[:PORT]")
+    serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin))
     return 0
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import viser
 from threadpoolctl import threadpool_limits
 
+from webapp.access import AccessPolicy, guarded_server
 from webapp.lab.commands import SetDesiredPose
 from webapp.lab.settings import LabSettings
 from webapp.lab.snapshot import LabSnapshot
@@ -179,11 +180,17 @@ def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) 
     return App(server, lab, scene, panels, presenter)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = AppSettings()) -> None:
+def serve(
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    settings: AppSettings = AppSettings(),
+    allowed_origins: tuple[str, ...] = (),
+) -> None:
     """Serve the lab until Ctrl-C (or SIGTERM), then shut everything down.
 
     Binds the loopback interface unless told otherwise; ``--host 0.0.0.0`` shares the lab with
-    the network and says so.
+    the network, says so and requires the access token printed in the URL. Only the page's own
+    origin and ``allowed_origins`` may open the websocket (see :mod:`webapp.access`).
     """
     if host in _ALL_INTERFACES:
         print(
@@ -192,7 +199,8 @@ def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = App
             file=sys.stderr,
             flush=True,
         )
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    policy = AccessPolicy.for_host(host, allowed_origins)
+    server = guarded_server(host, port, policy)
     app = None
     stop = threading.Event()
     previous = None
@@ -205,7 +213,8 @@ def serve(host: str = "127.0.0.1", port: int = 8080, settings: AppSettings = App
             print(f"hvslab: port {port} is busy; using {actual}", file=sys.stderr, flush=True)
         shown = "127.0.0.1" if host in _ALL_INTERFACES else host
         shown = f"[{shown}]" if ":" in shown else shown
-        print(f"hvslab web lab ready: http://{shown}:{actual}  (Ctrl-C to stop)", flush=True)
+        query = f"/?token={policy.token}" if policy.token else ""
+        print(f"hvslab web lab ready: http://{shown}:{actual}{query}  (Ctrl-C to stop)", flush=True)
         if settings.lab.records_dir is not None:
             print(f"hvslab: every trial's records are saved to {settings.lab.records_dir}/ as it runs", flush=True)
         while not stop.wait(0.5):

@@ -4,6 +4,7 @@ import pytest
 import viser
 
 from tests.webapp.gui_driver import GuiDriver
+from webapp.access import AccessPolicy, guarded_server
 from webapp.app import AppSettings, build_app
 from webapp.lab.commands import ClearLightSteps, SetDesiredPose
 from webapp.lab.settings import LabSettings
@@ -11,7 +12,7 @@ from webapp.panels.window import LabPanels
 
 
 def start_app(**lab_settings) -> tuple[viser.ViserServer, object]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server = guarded_server("127.0.0.1", 0, AccessPolicy())  # as hvslab serve on loopback
     try:
         settings = {"scenario": "paper-compare", "iterations_per_s": None, "compute_z_sweep": False, **lab_settings}
         return server, build_app(server, AppSettings(lab=LabSettings(**settings)))

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -97,9 +98,16 @@ def test_serve_binds_loopback_prints_the_url_and_stops_cleanly(served, tmp_path)
 def test_serve_on_all_interfaces_warns(served):
     s = served("--host", "0.0.0.0")
     url = s.url()
-    port = int(url.rsplit(":", 1)[1])
+    port = int(url.split("/?")[0].rsplit(":", 1)[1])
     assert listen_addresses(port) == {"0.0.0.0"}
     assert any("warning" in line and "all network interfaces" in line for line in s.err)
+    base, _, token = url.partition("/?token=")
+    assert len(token) >= 20, "the printed URL carries the access token"
+    with pytest.raises(urllib.error.HTTPError) as refused:
+        urllib.request.urlopen(base + "/", timeout=10)
+    assert refused.value.code == 403
+    with urllib.request.urlopen(url, timeout=10) as r:
+        assert r.status == 200
     assert s.stop(signal.SIGTERM) == 0
 
 
