@@ -18,7 +18,7 @@ from hvslab.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-DOCS = ("method.md", "simulator.md", "results.md", "performance.md", "CONTRIBUTING.md", "history.md")
+DOCS = ("method.md", "simulator.md", "results.md", "performance.md", "CONTRIBUTING.md", "history.md", "webapp.md")
 PAGES = (README, *(ROOT / "docs" / name for name in DOCS))
 README_MAX_BYTES = 12 * 1024
 COMMANDS = (

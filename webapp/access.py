@@ -129,10 +129,9 @@ def _peer(connection: Any) -> str:
 class _MisbehaviourFilter(logging.Filter):
     """Turns websockets' tracebacks about one client into one :class:`ClientLog` line."""
 
-    failures = {
-        "connection handler failed": "sent a message the lab cannot read; disconnected",
-        "opening handshake failed": "sent a malformed handshake; disconnected",
-    }
+    failures = {"connection handler failed": "sent a message the lab cannot read; disconnected"}
+    """(viser itself silences "opening handshake failed": browsers trigger it when they drop a
+    half-open connection.)"""
 
     def __init__(self, log: ClientLog):
         super().__init__()

@@ -115,8 +115,10 @@ class Presenter:
             self.scene.show_stage(pose)
         if snap.desired_version != self._shown.get("desired_version"):
             self._shown["desired_version"] = snap.desired_version
-            if snap.desired_origin != "gizmo":  # a dragged gizmo already shows its pose
+            if snap.desired_origin != "gizmo":
                 self.scene.show_target(np.asarray(snap.desired_pose))
+            else:  # a dragged gizmo already shows its pose
+                self.scene.note_target(np.asarray(snap.desired_pose))
         traj = snap.trajectory_camera
         key = (snap.trial_id, len(traj))
         last = self._shown.get("trajectory")
@@ -174,7 +176,13 @@ def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) 
             notifications.notify(server, event.client, "Target not applied", f"{type(exc).__name__}: {exc}", "error")
 
     scene.gizmo.on_update(gizmo_moved)
+    scene.turn_gizmo.on_update(gizmo_moved)
+    reset: viser.GuiButtonHandle = getattr(panels, "reset_button")  # noqa: B009 (set by name_handles)
+    scene.cameras.add_toggle(server.gui, order=reset.order + 0.5)  # under the run buttons
+    server.on_client_connect(lambda client: scene.cameras.show(client, "Die"))
     presenter = Presenter(lab, scene, panels, settings.frame_hz, settings.scene_hz)
+    presenter.tick()  # the scene shows the lab's first state, which the first camera frames
+    scene.frame_initial_camera()
     lab.start()
     presenter.start()
     return App(server, lab, scene, panels, presenter)

@@ -1,5 +1,5 @@
 """The 3D scene: hexapod base, legs and top plate, the textured die, the microscope and its
-frustum, the semi-transparent target ghost with its transform gizmo, and the die's trajectory.
+frustum, the semi-transparent target ghost with its two gizmos (move, turn), and the die's trajectory.
 
 One unit system: metres, in the stage base frame F (z up, origin at the top-plate centre at
 home), exactly the core's frames. Poses come from the core's kinematics
@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from core.geometry import pose_from_platform_transform
 from core.hardware.sample import die_mesh
 from webapp.lab.snapshot import LabStatics
+from webapp.views import CameraFraming, CameraView, box_corners, die_corners, field_corners, frame
 
 Array = NDArray[np.float64]
 RGB = tuple[int, int, int]
@@ -38,22 +39,35 @@ class SceneStyle:
     objective_length_m: float = 0.045
     body_radius_m: float = 0.017
     body_length_m: float = 0.04
-    gizmo_scale_m: float = 0.011
-    ghost_opacity: float = 0.35
+    move_gizmo_px: float = 110.0
+    """Length of the target's translation arrows on screen (viser's ``fixed`` gizmo: the same size
+    at every zoom)."""
+    turn_gizmo_px: float = 300.0
+    """Scale of the rotation gizmo: its quarter rings (radius 0.65 of it, ~195 px) lie well beyond
+    the arrows' tips, so a drag aimed at an arrow does not catch a ring."""
+    ghost_opacity: float = 0.45
+    ghost_outline_px: float = 3.0
+    ghost_clearance_m: float = 20e-6
     trajectory_thickness_px: float = 3.0
     base_color: RGB = (110, 116, 128)
     leg_color: RGB = (196, 150, 60)
     plate_color: RGB = (72, 78, 92)
     microscope_color: RGB = (180, 186, 196)
     frustum_color: RGB = (230, 90, 40)
-    ghost_color: RGB = (60, 150, 255)
+    ghost_color: RGB = (0, 210, 255)
+    """Cyan: apart from the grey die, the orange frustum and the magenta trajectory."""
     trajectory_color: RGB = (220, 30, 120)
     lean_lighting: bool = True
     """Default lights without shadows or environment map (cheap on software WebGL)."""
     floor_grid: bool = False
     """A 1 cm grid under the hexapod: costs about a third of a frame with software WebGL."""
-    camera_position: tuple[float, float, float] = (0.125, -0.17, 0.095)
-    camera_look_at: tuple[float, float, float] = (0.0, 0.0, 0.045)
+    camera_fov_rad: float = math.radians(40.0)
+    """Vertical field of view of the 3D view (viser's 75° distorts the die seen from a few cm)."""
+    view_margin: float = 0.88
+    """Fraction of the canvas a framed view fills."""
+    default_aspect: float = 0.55
+    """Canvas width / height assumed before a browser reports its own (the 3D view sits between
+    the docked panels)."""
 
 
 def wxyz_from_matrix(R: Array) -> NDArray[np.floating]:
@@ -78,6 +92,13 @@ def matrix_from_pose(position: Array, wxyz: Array) -> Array:
     return T
 
 
+def box_edges(lo: Array, hi: Array) -> NDArray[np.float32]:
+    """The 12 edges of an axis-aligned box, as (12, 2, 3) line segments."""
+    c = box_corners(lo, hi)  # index 4i + 2j + k for the (lo, hi) choice of x, y, z
+    pairs = [(a, a | bit) for bit in (1, 2, 4) for a in range(8) if not a & bit]
+    return np.array([[c[a], c[b]] for a, b in pairs], np.float32)
+
+
 def frustum_scale(fov: float, aspect: float, depth_m: float) -> float:
     """Scale for viser's frustum so it reaches ``depth_m`` (viser normalises its volume)."""
     y = math.tan(fov / 2.0)
@@ -97,11 +118,14 @@ class LabScene:
         sc.configure_environment_map(None if style.lean_lighting else "warehouse")
         if style.lean_lighting:
             sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(90, 90, 100), intensity=1.6)
-        server.initial_camera.position = style.camera_position
-        server.initial_camera.look_at = style.camera_look_at
+        self._stage_pose, self._target_pose = np.zeros(6), np.zeros(6)
+        self.cameras = CameraFraming(self.framed, style.camera_fov_rad, style.default_aspect)
+        """Frames each browser's camera to a view; the "3D view" toggle."""
+        server.initial_camera.fov = style.camera_fov_rad
         server.initial_camera.up = (0.0, 0.0, 1.0)
-        server.initial_camera.near = 0.002
+        server.initial_camera.near = 0.001
         server.initial_camera.far = 5.0
+        self.frame_initial_camera()
         g = statics.geometry
         base_z = float(np.min(g.base_joints[:, 2]))
         if style.floor_grid:
@@ -166,24 +190,53 @@ class LabScene:
         self._shown_traj_len = -1
 
     def _add_target(self, statics: LabStatics) -> None:
-        """The gizmo that drags the desired pose, with the die's ghost at the target."""
+        """Two gizmos that drag the desired pose, with the die's ghost at the target.
+
+        ``/target`` only translates (its arrows stay along F's axes); its child ``/target/turn``
+        only rotates, about the die's top-face centre, with rings beyond the arrows' tips. The
+        target's die frame is the two composed (:meth:`target_pose`).
+        """
         sc, style = self.server.scene, self.style
         spec = statics.die.spec
         T = die_transform(statics, np.zeros(6))
         self.gizmo = sc.add_transform_controls(
             "/target",
-            scale=style.gizmo_scale_m,
+            scale=style.move_gizmo_px,
             line_width=3.0,
+            fixed=True,
             depth_test=False,
+            disable_rotations=True,
             position=tuple(T[:3, 3]),
+        )
+        self.turn_gizmo = sc.add_transform_controls(
+            "/target/turn",
+            scale=style.turn_gizmo_px,
+            disable_axes=True,
+            disable_sliders=True,
+            line_width=3.0,
+            fixed=True,
+            depth_test=False,
             wxyz=wxyz_from_matrix(T[:3, :3]),
         )
+        # A little larger than the die, so its faces never sit in the die's (no z-fighting once
+        # the die reaches it), and outlined, so its edges show against the die's texture.
+        size = np.array([spec.width_m, spec.height_m, spec.thickness_m]) + 2 * style.ghost_clearance_m
         sc.add_box(
-            "/target/ghost",
+            "/target/turn/ghost",
             color=style.ghost_color,
-            dimensions=(spec.width_m, spec.height_m, spec.thickness_m),
+            dimensions=tuple(size),
             position=(0.0, 0.0, -spec.thickness_m / 2),
             opacity=style.ghost_opacity,
+        )
+        sc.add_line_segments(
+            "/target/turn/outline",
+            points=box_edges(-size / 2 - (0, 0, spec.thickness_m / 2), size / 2 - (0, 0, spec.thickness_m / 2)),
+            colors=style.ghost_color,
+            thickness=style.ghost_outline_px,
+            thickness_units="screen",
+        )
+        self.target_label = sc.add_label(  # drawn over everything: the ghost may lie inside the stage
+            "/target/turn/label", "target", position=(0.0, 0.0, spec.thickness_m), anchor="bottom-left"
         )
 
     def _add_microscope(self) -> None:
@@ -228,19 +281,66 @@ class LabScene:
 
     # -- updates (presenter thread) -----------------------------------------------------------
     def show_stage(self, q: Array) -> None:
+        self._stage_pose = np.asarray(q, float)
         T = self.statics.geometry.platform_transform(np.asarray(q, float))
         self.platform.position = T[:3, 3]
         self.platform.wxyz = wxyz_from_matrix(T[:3, :3])
         self.legs.points = self._leg_points(q)
+        self._label_target()
+
+    def note_target(self, q: Array) -> None:
+        """The target a gizmo drag set: the gizmos already show it; the label and the die view follow."""
+        self._target_pose = np.asarray(q, float)
+        self._label_target()
 
     def show_target(self, q: Array) -> None:
+        self._target_pose = np.asarray(q, float)
         T = die_transform(self.statics, q)
         self.gizmo.position = T[:3, 3]
-        self.gizmo.wxyz = wxyz_from_matrix(T[:3, :3])
+        self.gizmo.wxyz = (1.0, 0.0, 0.0, 0.0)
+        self.turn_gizmo.wxyz = wxyz_from_matrix(T[:3, :3])
+        self._label_target()
+
+    def _label_target(self) -> None:
+        """'target', with how far below or above the die it lies when that hides it (10 µm steps)."""
+        dz = die_transform(self.statics, self._target_pose)[2, 3] - die_transform(self.statics, self._stage_pose)[2, 3]
+        steps = int(round(dz / 10e-6))
+        text = (
+            "target"
+            if abs(steps) * 10e-6 < self.statics.die.spec.thickness_m
+            else (f"target, {abs(steps) * 10} µm {'below' if steps < 0 else 'above'}")
+        )
+        if self.target_label.text != text:
+            self.target_label.text = text
 
     def target_pose(self) -> Array:
-        """The stage pose the gizmo currently shows (m, rad)."""
-        return stage_pose_from_die(self.statics, matrix_from_pose(self.gizmo.position, self.gizmo.wxyz))
+        """The stage pose the two gizmos currently show (m, rad)."""
+        moved = matrix_from_pose(self.gizmo.position, self.gizmo.wxyz)
+        turned = matrix_from_pose(self.turn_gizmo.position, self.turn_gizmo.wxyz)
+        return stage_pose_from_die(self.statics, moved @ turned)
+
+    def framed(self, view: str, aspect: float) -> CameraView:
+        """The camera of ``view`` (:data:`~webapp.views.VIEWS`) for a canvas of width/height ``aspect``."""
+        s = self.statics
+        if view == "Die":
+            poses = (self._stage_pose, self._target_pose)
+            points = np.concatenate([die_corners(s, die_transform(s, q)) for q in poses])
+        elif view == "Field":
+            points = field_corners(s)
+        else:
+            st, g = self.style, s.geometry
+            base_z = float(np.min(g.base_joints[:, 2])) - st.base_height_m
+            top = float(s.T_Fc[2, 3]) + st.body_length_m
+            r = st.base_radius_m
+            points = box_corners(np.array([-r, -r, base_z]), np.array([r, r, top]))
+        return frame(view, points, self.style.camera_fov_rad, aspect, self.style.view_margin)
+
+    def frame_initial_camera(self) -> None:
+        """The camera a browser starts with: the die view of the poses shown now (each browser
+        is framed again to its own canvas once it connects)."""
+        start = self.framed("Die", self.style.default_aspect)
+        self.server.initial_camera.position = start.position
+        self.server.initial_camera.look_at = start.look_at
 
     def show_trajectory(self, points_camera: Array) -> None:
         """The die's path (Fig. 4d): camera-frame positions (N, 3), drawn in F."""

@@ -50,10 +50,12 @@ class GuiDriver:
 
     def drag_gizmo(self, q) -> LabSnapshot:
         """Drag the target gizmo so it shows stage pose ``q`` (m, rad), then release it."""
-        gizmo = self.app.scene.gizmo
+        scene = self.app.scene
+        gizmo = scene.gizmo  # the translation gizmo; its child scene.turn_gizmo holds the rotation
         T = die_transform(self.app.lab.statics, np.asarray(q, float))
         gizmo.position = T[:3, 3]
-        gizmo.wxyz = wxyz_from_matrix(T[:3, :3])
+        gizmo.wxyz = (1.0, 0.0, 0.0, 0.0)
+        scene.turn_gizmo.wxyz = wxyz_from_matrix(T[:3, :3])
         for phase in ("start", "update", "end"):
             event = TransformControlsEvent(client=None, client_id=None, target=gizmo, phase=phase)
             for cb in list(gizmo._impl_aux.update_cb):

@@ -311,49 +311,151 @@ def _rotation(wxyz) -> np.ndarray:
 POSE_LABELS = ("x (µm)", "y (µm)", "z (µm)", "rx (°)", "ry (°)", "rz (°)")
 
 
-def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
-    """A real mouse drag on the target gizmo (no Python call into its callbacks): the lab takes
-    the new target, keeps it servoable (clamped with a notice if need be) and the sliders follow."""
+class Projection:
+    """World (F, m) to page pixels with the browser's own camera (viser: OpenCV frame, wxyz
+    camera-to-world), on the canvas' CSS box (viser may render it at a lower resolution)."""
+
+    def __init__(self, server, page: Page):
+        cam = next(iter(server.get_clients().values())).camera
+        self.R, self.t = _rotation(cam.wxyz), np.asarray(cam.position)
+        self.box = page.locator("canvas").first.bounding_box()
+        self.f = (self.box["height"] / 2) / math.tan(cam.fov / 2)
+
+    def __call__(self, p) -> np.ndarray:
+        c = self.R.T @ (np.asarray(p, float) - self.t)
+        b = self.box
+        return np.array([b["x"] + b["width"] / 2 + self.f * c[0] / c[2], b["y"] + b["height"] / 2 + self.f * c[1] / c[2]])
+
+    def extent(self, points) -> tuple[float, float, bool]:
+        """Width and height (px) the points span on the page, and whether all are on the canvas."""
+        uv = np.array([self(p) for p in points])
+        b = self.box
+        inside = bool(np.all((uv[:, 0] >= b["x"]) & (uv[:, 0] <= b["x"] + b["width"]) & (uv[:, 1] >= b["y"])
+                             & (uv[:, 1] <= b["y"] + b["height"])))
+        return float(np.ptp(uv[:, 0])), float(np.ptp(uv[:, 1])), inside
+
+
+def choose_view(page: Page, server, view: str) -> Projection:
+    """Click a "3D view" button and wait until the browser reports the camera the lab set."""
+    click(page, view)
+    client = next(iter(server.get_clients().values()))
+    deadline = time.monotonic() + 15
+    while True:
+        time.sleep(0.5)
+        before = np.array(client.camera.position)
+        time.sleep(0.5)
+        if np.allclose(before, client.camera.position, rtol=0, atol=1e-7):
+            return Projection(server, page)
+        assert time.monotonic() < deadline, "the camera never settled"
+
+
+def die_and_target(app):
+    from webapp.scene import die_transform
+    from webapp.views import die_corners
+
+    s, st = app.lab.statics, app.lab.snapshot()
+    return (die_corners(s, die_transform(s, np.asarray(st.pose))),
+            die_corners(s, die_transform(s, np.asarray(st.desired_pose))))
+
+
+def test_the_3d_view_frames_the_die_and_the_target_and_toggles_to_the_stage(lab_app, page):
     server, app = lab_app
     re_arm(page, app)
-    app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
-    before = app.lab.sync().desired_pose
-    cam = next(iter(server.get_clients().values())).camera  # viser: OpenCV frame, wxyz camera-to-world
-    R, t = _rotation(cam.wxyz), np.asarray(cam.position)
-    box = page.locator("canvas").first.bounding_box()
-    f = (box["height"] / 2) / math.tan(cam.fov / 2)
+    die, target = die_and_target(app)
+    shown = choose_view(page, server, "Die")
+    w, h, inside = shown.extent(np.concatenate([die, target]))
+    box = shown.box
+    print(f"die view: die and target span {w:.0f} x {h:.0f} px of a {box['width']:.0f} x {box['height']:.0f} canvas")
+    assert inside, "the die or its target is off the canvas"
+    assert w > 0.6 * box["width"] or h > 0.6 * box["height"], "the die is not framed"
+    shown = choose_view(page, server, "Stage")
+    w, h, inside = shown.extent(die)
+    geometry = app.lab.statics.geometry
+    base = np.asarray(geometry.base_joints)
+    assert shown.extent(base)[2] and shown.extent(np.asarray(app.lab.statics.T_Fc)[None, :3, 3])[2]
+    assert w < 0.15 * box["width"], "the stage view shows more than the die"
+    shown = choose_view(page, server, "Die")
+    assert shown.extent(die)[0] > 0.5 * box["width"] or shown.extent(die)[1] > 0.5 * box["height"]
 
-    def screen(p):
-        c = R.T @ (np.asarray(p) - t)
-        return box["x"] + box["width"] / 2 + f * c[0] / c[2], box["y"] + box["height"] / 2 + f * c[1] / c[2]
 
-    g = app.scene.gizmo
-    Rg, pg, s = _rotation(g.wxyz), np.asarray(g.position), app.scene.style.gizmo_scale_m
+def drag_x_arrow(page: Page, server, app, shown: Projection, pixels: float) -> np.ndarray:
+    """Drag the target's x arrow by ``pixels`` along it on screen; the target's change (m, rad)."""
+    before = np.asarray(app.lab.sync().desired_pose)
+    origin = np.asarray(app.scene.gizmo.position)
+    o, ahead = shown(origin), shown(origin + (1e-3, 0, 0))
+    along = (ahead - o) / np.linalg.norm(ahead - o)
+    length = app.scene.style.move_gizmo_px  # a fixed-size gizmo: its arrows are this long on screen
+    for frac in (0.7, 0.55, 0.85, 0.4):
+        u0, v0 = o + along * frac * length
+        page.mouse.move(u0, v0)
+        page.mouse.down()
+        for k in range(1, 11):
+            page.mouse.move(u0 + along[0] * pixels * k / 10, v0 + along[1] * pixels * k / 10)
+            time.sleep(0.03)
+        page.mouse.up()
+        try:
+            after = app.lab.wait_for(lambda snap: snap.desired_pose != tuple(before), timeout=5).desired_pose
+        except TimeoutError:
+            continue
+        return np.asarray(after) - before
+    pytest.fail("no mouse drag on the x arrow changed the target")
+
+
+def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
+    """Real mouse drags on the target's x arrow (no Python call into its callbacks): a few µm per
+    pixel, nothing but x changes (no rotation ring caught), and the sliders follow."""
+    server, app = lab_app
+    re_arm(page, app)
     try:
-        for frac in (0.55, 0.7, 0.85, 1.0):  # points along the gizmo's x handle, dragged outwards
-            (u0, v0), (u1, v1) = screen(pg + Rg @ (frac * s, 0, 0)), screen(pg + Rg @ ((frac + 0.4) * s, 0, 0))
-            page.mouse.move(u0, v0)
-            page.mouse.down()
-            for k in range(1, 11):
-                page.mouse.move(u0 + (u1 - u0) * k / 10, v0 + (v1 - v0) * k / 10)
-                time.sleep(0.03)
-            page.mouse.up()
-            try:
-                s_after = app.lab.wait_for(lambda snap: snap.desired_pose != before, timeout=5)
-                break
-            except TimeoutError:
-                continue
-        else:
-            pytest.fail("no mouse drag on the gizmo changed the target")
+        rates = {}
+        for view, most in (("Die", 30.0), ("Field", 12.0)):  # 1400 x 900: the canvas is ~490 px wide
+            app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
+            app.lab.sync()
+            shown = choose_view(page, server, view)
+            moved = drag_x_arrow(page, server, app, shown, 40.0)
+            rates[view] = moved[0] * 1e6 / 40.0
+            assert np.allclose(moved[1:3], 0, atol=1e-7) and np.allclose(moved[3:], 0, atol=1e-7), moved
+            assert 0 < rates[view] <= most, f"{view} view: {rates[view]:.1f} µm per pixel"
+        print("µm of x per pixel of drag: " + ", ".join(f"{v} view {r:.1f}" for v, r in rates.items()))
+        s_after = app.lab.snapshot()
         assert app.lab.alive and app.lab.statics.limits.violation(s_after.desired_pose) == ""
         want = np.asarray(s_after.desired_pose) / POSE_UNITS
         deadline = time.monotonic() + 10
         while True:
-            shown = [float(slider(page, label).get_attribute("aria-valuenow")) for label in POSE_LABELS]
-            if np.allclose(shown, want, atol=0.02):
+            shown_values = [float(slider(page, label).get_attribute("aria-valuenow")) for label in POSE_LABELS]
+            if np.allclose(shown_values, want, atol=0.02):
                 break
-            assert time.monotonic() < deadline, f"the sliders show {shown}, the target is {want}"
+            assert time.monotonic() < deadline, f"the sliders show {shown_values}, the target is {want}"
             time.sleep(0.2)
+    finally:
+        app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
+        app.lab.sync()
+        choose_view(page, server, "Die")
+
+
+def test_the_target_ghost_stands_out_against_the_die(lab_app, page, tmp_path):
+    """A target 1 mm along x, level with the die: its cyan ghost covers a good part of the canvas
+    (before: 0.35 opacity blue over a die of ~10 px)."""
+    server, app = lab_app
+    re_arm(page, app)
+    start = np.asarray(app.lab.snapshot().pose)
+    try:
+        app.lab.post(SetDesiredPose(tuple(start + (1e-3, 0, 0, 0, 0, 0)), origin="test"))
+        app.lab.sync()
+        shown = choose_view(page, server, "Die")
+        close_notifications(page)
+        time.sleep(1.0)
+        b = shown.box
+        path = tmp_path / "die-view.png"
+        page.screenshot(path=str(path), clip={"x": b["x"], "y": b["y"], "width": b["width"], "height": b["height"]})
+        from PIL import Image
+
+        rgb = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        r, g, bl = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+        # Tinted cyan: the grey die shows r = g = b, the blue-grey background g - r < 15.
+        cyan = (g - r > 30) & (bl - r > 30)
+        print(f"cyan ghost pixels: {cyan.mean():.1%} of the canvas")
+        assert cyan.mean() > 0.08, f"the ghost covers {cyan.mean():.2%} of the 3D view"
     finally:
         app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
         app.lab.sync()

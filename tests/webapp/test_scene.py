@@ -19,3 +19,16 @@ def test_gizmo_pose_round_trip(fractions):
 
     q = np.array(fractions) * np.array(StageLimits().upper)
     assert np.allclose(stage_pose_from_die(Statics, die_transform(Statics, q)), q, atol=1e-12)
+
+
+def test_the_ghost_outline_has_the_twelve_edges_of_its_box():
+    from webapp.scene import box_edges
+
+    size = np.array([10e-3, 5e-3, 0.5e-3])
+    edges = box_edges(-size / 2, size / 2).astype(float)
+    d = np.abs(edges[:, 1] - edges[:, 0])
+    assert edges.shape == (12, 2, 3)
+    for axis in range(3):  # four edges along each axis, each as long as the box is on it
+        along = d[:, axis] > 0
+        assert along.sum() == 4 and np.allclose(d[along, axis], size[axis]) and np.allclose(d[along][:, np.arange(3) != axis], 0)
+    assert len({tuple(sorted(map(tuple, e.round(9)))) for e in edges}) == 12
