@@ -372,6 +372,9 @@ def cmd_serve(args) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"port {args.port} is outside 0-65535")
+    for origin in args.allow_origin:
+        if not origin.startswith(("http://", "https://")):
+            raise UsageError(f"--allow-origin {origin}: an origin is http://HOST[:PORT] or https://HOST[:PORT]")
     settings = AppSettings()
     if not args.no_records:
         folder = Path(args.records).expanduser().resolve()
@@ -387,9 +390,6 @@ def cmd_serve(args) -> int:
                 "use another folder or --no-records"
             ) from None
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
-    for origin in args.allow_origin:
-        if not origin.startswith(("http://", "https://")):
-            raise UsageError(f"--allow-origin {origin}: an origin is http://HOST[:PORT] or https://HOST[:PORT]")
     serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin))
     return 0
 

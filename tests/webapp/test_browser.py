@@ -378,27 +378,26 @@ def test_the_3d_view_frames_the_die_and_the_target_and_toggles_to_the_stage(lab_
     assert shown.extent(die)[0] > 0.5 * box["width"] or shown.extent(die)[1] > 0.5 * box["height"]
 
 
-def drag_x_arrow(page: Page, server, app, shown: Projection, pixels: float) -> np.ndarray:
-    """Drag the target's x arrow by ``pixels`` along it on screen; the target's change (m, rad)."""
+def drag_x_arrow(page: Page, app, shown: Projection, frac: float, pixels: float) -> np.ndarray:
+    """Grab the target's x arrow at ``frac`` of its length, drag it ``pixels`` along itself on
+    screen and release; the target's change (m, rad)."""
     before = np.asarray(app.lab.sync().desired_pose)
     origin = np.asarray(app.scene.gizmo.position)
     o, ahead = shown(origin), shown(origin + (1e-3, 0, 0))
     along = (ahead - o) / np.linalg.norm(ahead - o)
     length = app.scene.style.move_gizmo_px  # a fixed-size gizmo: its arrows are this long on screen
-    for frac in (0.7, 0.55, 0.85, 0.4):
-        u0, v0 = o + along * frac * length
-        page.mouse.move(u0, v0)
-        page.mouse.down()
-        for k in range(1, 11):
-            page.mouse.move(u0 + along[0] * pixels * k / 10, v0 + along[1] * pixels * k / 10)
-            time.sleep(0.03)
-        page.mouse.up()
-        try:
-            after = app.lab.wait_for(lambda snap: snap.desired_pose != tuple(before), timeout=5).desired_pose
-        except TimeoutError:
-            continue
-        return np.asarray(after) - before
-    pytest.fail("no mouse drag on the x arrow changed the target")
+    u0, v0 = o + along * frac * length
+    page.mouse.move(u0, v0)
+    page.mouse.down()
+    for k in range(1, 11):
+        page.mouse.move(u0 + along[0] * pixels * k / 10, v0 + along[1] * pixels * k / 10)
+        time.sleep(0.03)
+    page.mouse.up()
+    try:
+        after = app.lab.wait_for(lambda snap: snap.desired_pose != tuple(before), timeout=5).desired_pose
+    except TimeoutError:
+        pytest.fail(f"a drag on the x arrow at {frac:.0%} of its length did not change the target")
+    return np.asarray(after) - before
 
 
 def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
@@ -407,12 +406,14 @@ def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
     server, app = lab_app
     re_arm(page, app)
     try:
+        # Before: the x arrow was 25 px long, a grab at 40% or 55% of it turned ry by 3.48°, and a
+        # pixel moved x by 335 µm. 1400 x 900: the 3D view is ~490 px wide.
         rates = {}
-        for view, most in (("Die", 30.0), ("Field", 12.0)):  # 1400 x 900: the canvas is ~490 px wide
+        for view, frac, most in (("Die", 0.4, 30.0), ("Die", 0.85, 30.0), ("Field", 0.6, 12.0)):
             app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
             app.lab.sync()
             shown = choose_view(page, server, view)
-            moved = drag_x_arrow(page, server, app, shown, 40.0)
+            moved = drag_x_arrow(page, app, shown, frac, 40.0)
             rates[view] = moved[0] * 1e6 / 40.0
             assert np.allclose(moved[1:3], 0, atol=1e-7) and np.allclose(moved[3:], 0, atol=1e-7), moved
             assert 0 < rates[view] <= most, f"{view} view: {rates[view]:.1f} µm per pixel"
@@ -459,3 +460,76 @@ def test_the_target_ghost_stands_out_against_the_die(lab_app, page, tmp_path):
     finally:
         app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
         app.lab.sync()
+
+
+def test_a_lab_with_an_access_token_opens_only_from_its_url(playwright):
+    """What ``hvslab serve --host 0.0.0.0`` does, on loopback: the page needs the printed URL's
+    token once, then its cookie carries it (the websocket and a second tab)."""
+    from webapp.access import AccessPolicy, guarded_server
+    from webapp.app import AppSettings, build_app
+    from webapp.lab.settings import LabSettings
+
+    server = guarded_server("127.0.0.1", 0, AccessPolicy(token="a-test-token-of-24-chars"))
+    app = build_app(server, AppSettings(lab=LabSettings(scenario="paper-compare", iterations_per_s=None,
+                                                        compute_z_sweep=False)))
+    ctx, profile = launch(playwright)
+    try:
+        base = f"http://127.0.0.1:{server.get_port()}"
+        page = ctx.pages[0]
+        assert page.goto(base + "/").status == 403
+        time.sleep(1.0)
+        assert not server.get_clients()
+        assert page.goto(base + "/?token=a-test-token-of-24-chars").status == 200
+        page.get_by_role("button", name="Start", exact=True).wait_for(timeout=30_000)
+        other = ctx.new_page()
+        assert other.goto(base + "/").status == 200
+        other.get_by_role("button", name="Start", exact=True).wait_for(timeout=30_000)
+        assert len(server.get_clients()) == 2
+    finally:
+        ctx.close()
+        shutil.rmtree(profile, ignore_errors=True)
+        app.close()
+        server.stop()
+
+
+OPEN_WEBSOCKET = """async ([url, protocol]) => await new Promise((done) => {
+  const ws = new WebSocket(url, [protocol]);
+  ws.onopen = () => { ws.close(); done("opened"); };
+  ws.onerror = () => done("refused");
+  setTimeout(() => done("timeout"), 10000);
+})"""
+
+
+def test_a_page_of_another_origin_cannot_open_the_lab_websocket(lab_app, browser):
+    """The attack of issue 19: a page from elsewhere, open in the user's browser, connects to the
+    lab. Elsewhere is another local server here (127.0.0.1, another port: chromium itself keeps
+    public pages from loopback addresses)."""
+    import http.server
+    import threading
+
+    import viser
+
+    class Blank(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(b"<title>another site</title>")
+
+        def log_message(self, *args):
+            pass
+
+    other = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Blank)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    server, _ = lab_app
+    url, protocol = f"ws://127.0.0.1:{server.get_port()}", f"viser-v{viser.__version__}"
+    page = browser.new_page()
+    try:
+        page.goto(f"http://127.0.0.1:{other.server_address[1]}/")
+        assert page.evaluate(OPEN_WEBSOCKET, [url, protocol]) == "refused"
+        page.goto(f"http://127.0.0.1:{server.get_port()}/")  # the lab's own page may
+        assert page.evaluate(OPEN_WEBSOCKET, [url, protocol]) == "opened"
+    finally:
+        page.close()
+        other.shutdown()
+        other.server_close()

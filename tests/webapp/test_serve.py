@@ -129,3 +129,10 @@ def test_bad_port_is_a_usage_error():
     r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--port", "70000"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "port" in r.stderr
+
+
+def test_an_allow_origin_that_is_not_an_origin_is_a_usage_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--allow-origin", "lab.example",
+                        "--records", str(tmp_path / "runs")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--allow-origin lab.example" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "runs").exists()
