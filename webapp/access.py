@@ -7,7 +7,8 @@ it to listen. :func:`guarded_server` wraps that one call for the time of the con
 lock, restored at once) and adds two of websockets' documented ``serve`` arguments:
 ``process_request``, the handshake hook, runs :meth:`AccessPolicy.refusal` before viser's own (which
 serves the page), and ``max_size`` replaces viser's 50 MB. A refused handshake gets HTTP 403 before
-viser sees the client, so a refused page never reaches the lab.
+viser sees the client, so a refused page never reaches the lab. A logging filter on websockets'
+"websockets.server" logger turns its traceback for a client's unreadable message into one line.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from http import HTTPStatus
-from http.cookies import SimpleCookie
+from http.cookies import CookieError, SimpleCookie
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
@@ -37,9 +38,17 @@ def _origin(text: str) -> str:
     return text.strip().rstrip("/").lower()
 
 
+def _same(given: str, token: str) -> bool:
+    """Constant-time comparison (of bytes: compare_digest refuses non-ASCII text)."""
+    return hmac.compare_digest(given.encode("utf-8", "surrogateescape"), token.encode())
+
+
 def _hostname(host_header: str) -> str:
-    """'127.0.0.1:8080' -> '127.0.0.1', '[::1]:8080' -> '::1'."""
-    return (urlsplit(f"//{host_header}").hostname or "").lower()
+    """'127.0.0.1:8080' -> '127.0.0.1', '[::1]:8080' -> '::1'; '' if it is no host."""
+    try:
+        return (urlsplit(f"//{host_header}").hostname or "").lower()
+    except ValueError:  # '[::1' and the like
+        return ""
 
 
 @dataclass(frozen=True)
@@ -81,17 +90,19 @@ class AccessPolicy:
 
     def token_in_query(self, request: Request) -> bool:
         values = parse_qs(urlsplit(request.path).query).get("token", [])
-        return self.token is not None and any(hmac.compare_digest(v, self.token) for v in values)
+        return self.token is not None and any(_same(v, self.token) for v in values)
 
     def _has_token(self, request: Request) -> bool:
         assert self.token is not None
-        cookie = SimpleCookie()
+        if self.token_in_query(request):
+            return True
+        cookie: SimpleCookie = SimpleCookie()
         try:
             cookie.load(request.headers.get("Cookie", ""))
-        except Exception:
-            return self.token_in_query(request)
+        except CookieError:
+            return False
         morsel = cookie.get(TOKEN_COOKIE)
-        return self.token_in_query(request) or (morsel is not None and hmac.compare_digest(morsel.value, self.token))
+        return morsel is not None and _same(morsel.value, self.token)
 
 
 @dataclass

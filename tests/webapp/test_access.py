@@ -10,8 +10,12 @@ import urllib.request
 
 import pytest
 import viser
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from websockets.asyncio.client import connect
+from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.http11 import Request
 
 from tests.webapp.test_serve import served  # noqa: F401  (fixture)
 from webapp.access import AccessPolicy, ClientLog, guarded_server
@@ -164,3 +168,31 @@ def test_hvslab_serve_refuses_other_origins_and_takes_allow_origin(served):  # n
     assert s.stop() == 0
     assert not any("Traceback" in line for line in s.err), s.err
     assert sum("hvslab: client" in line for line in s.err) == 2, s.err
+
+
+HEADER = st.text(st.characters(min_codepoint=0x20, max_codepoint=0xFF, exclude_characters="\x7f"), max_size=40)
+"""What an HTTP parser lets through in a header value (websockets refuses control characters)."""
+
+
+@settings(max_examples=200, deadline=None)
+@given(HEADER, st.one_of(st.none(), HEADER), HEADER, st.text(max_size=40))
+def test_any_handshake_gets_an_answer_and_none_gets_in_without_the_token(host, origin, cookie, query):
+    """Whatever a client writes in Host, Origin, Cookie or the query, the policy answers (no
+    exception: that would drop the connection with a traceback) and never lets it in unless it
+    shows the token."""
+    headers = Headers({"Host": host, "Upgrade": "websocket", "Cookie": cookie})
+    if origin is not None:
+        headers["Origin"] = origin
+    request = Request(path="/?" + query, headers=headers)
+    assert AccessPolicy(token="the-token").refusal(request) is not None
+    AccessPolicy().refusal(request)  # answers
+
+
+def test_the_token_opens_from_the_query_or_the_cookie_only():
+    def ask(path="/", **headers):
+        return AccessPolicy(token="t0k").refusal(Request(path=path, headers=Headers({"Host": "10.0.0.2:8080", **headers})))
+
+    assert ask() is not None and ask("/?token=t0K") is not None and ask(Cookie="hvslab_token=t0") is not None
+    assert ask("/?token=t0k") is None and ask(Cookie="a=b; hvslab_token=t0k") is None
+    assert ask("/?token=t0k", Upgrade="websocket", Origin="http://evil.example") is not None
+    assert ask("/?token=t0k", Upgrade="websocket", Origin="http://10.0.0.2:8080") is None
