@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from core.blur import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
 from core.camera_model import PinholeCamera
 from core.geometry import homogeneous, invert, platform_transform
+from core.hardware.psf import DiskRenderer
 from core.hardware.sample import Die
 
 
@@ -54,6 +55,15 @@ class Optics:
     (``TrialConfig.focus_wobble``)."""
     background_albedo: float = 0.12
     """Reflectance of what surrounds the die (the anodised top plate); assumption."""
+    psf: str = "gaussian"
+    """Defocus PSF the frames are rendered with: "gaussian" (eq. 14, the controller's model) or
+    "disk" (the geometric blur disk of radius 2 m |dz|, :mod:`core.hardware.psf`)."""
+    spherical_aberration_m: float = 0.0
+    """Longitudinal spherical aberration (m) of the "disk" PSF: blur above and below focus differ."""
+
+    def __post_init__(self) -> None:
+        if self.psf not in ("gaussian", "disk"):
+            raise ValueError(f"psf must be 'gaussian' or 'disk', not {self.psf!r}")
 
     @property
     def px(self) -> float:
@@ -202,6 +212,7 @@ class SimulatedMicroscope:
         self.K = self.camera_model.K
         grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
+        self._disk = DiskRenderer(self) if o.psf == "disk" else None
 
     # -- geometry ------------------------------------------------------------------------
     def die_in_camera(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -267,6 +278,8 @@ class SimulatedMicroscope:
         blurs the light from outside the field into the edge pixels: mirroring the view at its
         edge instead biases the image scale a blurred frame seems to have.
         """
+        if self._disk is not None:  # the geometric PSF instead of eq. 14's Gaussian
+            return self._disk.defocused_albedo(T_cD)
         # The grid, not just the corners: the focal plane may cross the view of a tilted die.
         s_grid = self.defocus_sigma(T_cD, self._grid)
         lo, hi = float(s_grid.min()), float(s_grid.max())

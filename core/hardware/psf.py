@@ -1,0 +1,203 @@
+"""A defocus PSF from geometric optics: the blur disk, with optional spherical aberration.
+
+The controller models defocus as a Gaussian (eqs. 13-15); a real lens spreads a point |dz|
+from focus over the cone of rays cut by the focal plane, a uniform disk (Hecht, *Optics*,
+Sec. 5.7). In pixels the disk's radius is zeta = 2 m dz, m of eq. 15, so that its sigma per
+axis, r / 2, is the Gaussian's (:mod:`core.hardware.optics` derives m from NA). The in-focus
+diffraction spot (the Airy pattern's Gaussian, sigma_optics_px) is the texture's prefilter
+(:func:`core.hardware.microscope.prefiltered_texture`), so a frame is disk * Gaussian.
+
+Spherical aberration (longitudinal, alpha = 2 m delta px): the ray through pupil radius rho
+(0..1) crosses the axis alpha rho^2 beyond the paraxial focus, so at defocus zeta it lands at
+radius rho |zeta - alpha rho^2|; with rho^2 uniform over the pupil, the blur on one side of
+focus differs from the other (the circle of least confusion lies at 3/4 alpha, Smith,
+*Modern Optical Engineering*, Sec. 3.3).
+
+Cost: kernels are built once per blur level of a fixed grid (:func:`level_value`) and cached;
+a blur between two levels blends their kernels with the weight that keeps its second moment,
+so one frame is one convolution (:func:`cv2.filter2D`, DFT-based for large kernels). From
+2 x :data:`DOWNSAMPLED_MIN_RADIUS_PX` on the scene is area-downsampled by a power of two f,
+blurred there and upsampled bilinearly, the f^2 / 4 px^2 those add taken off the blend's
+variance. A tilted die is blurred per pixel by blending, pixel by pixel, the scenes blurred at
+every level its blur spans.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from core.hardware.microscope import SimulatedMicroscope
+
+FINE_STEP_PX = 0.25
+"""Spacing of the blur levels (disk radius, px) up to :data:`FINE_LIMIT_PX`."""
+FINE_LIMIT_PX = 4.0
+COARSE_RATIO = 1.0625
+"""Ratio of consecutive blur levels above :data:`FINE_LIMIT_PX`."""
+DOWNSAMPLED_MIN_RADIUS_PX = 6.0
+"""Large blurs run on a scene downsampled by the power of two f that keeps the blur's extent
+at least this many pixels."""
+UNIFORM_SPREAD_PX = 0.05
+"""A die whose disk radius varies by less than this over the view is blurred by one mean disk."""
+PUPIL_SAMPLES = 1 << 18
+"""Rays (equal-area pupil rings) a kernel is built from."""
+RADIAL_BINS = 4096
+SUPERSAMPLING = 16
+"""Sub-pixels per pixel side a kernel is integrated over (the pixel's area)."""
+_FINE_LEVELS = round(FINE_LIMIT_PX / FINE_STEP_PX)
+
+
+def level_value(index: int) -> float:
+    """Signed disk radius (px) of blur level ``index``: 0.25 px steps to 4 px, then 6.25 % steps."""
+    k = abs(index)
+    value = FINE_STEP_PX * k if k <= _FINE_LEVELS else FINE_LIMIT_PX * COARSE_RATIO ** (k - _FINE_LEVELS)
+    return math.copysign(value, index)
+
+
+def level_position(zeta_px: float) -> float:
+    """The continuous level index of signed radius ``zeta_px`` (inverse of :func:`level_value`)."""
+    x = abs(zeta_px)
+    k = x / FINE_STEP_PX if x <= FINE_LIMIT_PX else _FINE_LEVELS + math.log(x / FINE_LIMIT_PX) / math.log(COARSE_RATIO)
+    return math.copysign(k, zeta_px)
+
+
+def spot_variance_px2(zeta_px: float | NDArray, alpha_px: float) -> float | NDArray:
+    """Per-axis variance (px^2) of the geometric spot: E[rho^2 (zeta - alpha rho^2)^2] / 2 over
+    rho^2 uniform in [0, 1], i.e. (zeta^2 / 2 - 2 zeta alpha / 3 + alpha^2 / 4) / 2; zeta^2 / 4
+    for the plain disk."""
+    return 0.5 * (0.5 * zeta_px**2 - 2.0 * zeta_px * alpha_px / 3.0 + 0.25 * alpha_px**2)
+
+
+@lru_cache(maxsize=512)
+def defocus_kernel(zeta_px: float, alpha_px: float = 0.0) -> NDArray[np.float32]:
+    """The geometric defocus PSF (odd square, sums to 1) at signed defocus radius ``zeta_px``
+    with spherical aberration ``alpha_px``: each pixel is the spot's density integrated over
+    its area (:data:`SUPERSAMPLING`^2 sub-pixels), from :data:`PUPIL_SAMPLES` rays binned on
+    equal-area rings. Treat the result as read-only (it is cached)."""
+    t = (np.arange(PUPIL_SAMPLES) + 0.5) / PUPIL_SAMPLES  # rho^2, equal-area pupil rings
+    r2 = t * (zeta_px - alpha_px * t) ** 2
+    r2_max = float(r2.max())
+    half = int(math.ceil(math.sqrt(r2_max) + 0.5))
+    if r2_max < 1e-12 or half == 0:
+        return np.ones((1, 1), np.float32)
+    bin_r2 = r2_max * (1 + 1e-9) / RADIAL_BINS
+    counts = np.bincount(np.minimum((r2 / bin_r2).astype(np.int64), RADIAL_BINS - 1), minlength=RADIAL_BINS)
+    density = np.append(counts / (PUPIL_SAMPLES * math.pi * bin_r2), 0.0)  # per px^2; 0 beyond the spot
+    n = 2 * half + 1
+    sub = (np.arange(n * SUPERSAMPLING) + 0.5) / SUPERSAMPLING - half - 0.5
+    rr = sub[:, None] ** 2 + sub[None, :] ** 2
+    values = density[np.minimum((rr / bin_r2).astype(np.int64), RADIAL_BINS)]
+    kernel = values.reshape(n, SUPERSAMPLING, n, SUPERSAMPLING).mean(axis=(1, 3))
+    if kernel.sum() <= 0:  # a spot smaller than the sub-pixel grid
+        return np.ones((1, 1), np.float32)
+    out = (kernel / kernel.sum()).astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+def blended_kernel(zeta_px: float, alpha_px: float, variance_offset_px2: float = 0.0) -> NDArray[np.float32]:
+    """The kernel at ``zeta_px``: the two cached levels around it blended with the weight that
+    gives the spot's variance less ``variance_offset_px2`` (what resampling adds)."""
+    i0 = math.floor(level_position(zeta_px))
+    z0, z1 = level_value(i0), level_value(i0 + 1)
+    w = _variance_weight(float(spot_variance_px2(zeta_px, alpha_px)) - variance_offset_px2, z0, z1, alpha_px)
+    k0, k1 = defocus_kernel(z0, alpha_px), defocus_kernel(z1, alpha_px)
+    return _pad(k0, k1.shape[0]) * np.float32(1.0 - w) + _pad(k1, k0.shape[0]) * np.float32(w)
+
+
+def _variance_weight(target: float, z0: float, z1: float, alpha_px: float) -> float:
+    v0, v1 = float(spot_variance_px2(z0, alpha_px)), float(spot_variance_px2(z1, alpha_px))
+    return min(1.0, max(0.0, (target - v0) / (v1 - v0))) if v1 != v0 else 0.5
+
+
+def _pad(kernel: NDArray[np.float32], size: int) -> NDArray[np.float32]:
+    """``kernel`` zero-padded, centred, to at least ``size`` x ``size``."""
+    extra = max(0, (size - kernel.shape[0]) // 2)
+    return np.pad(kernel, extra) if extra else kernel
+
+
+def downsampling(extent_px: float) -> int:
+    """The power of two f that keeps a blur of ``extent_px`` at least :data:`DOWNSAMPLED_MIN_RADIUS_PX` px."""
+    return 2 ** max(0, int(math.floor(math.log2(max(extent_px, 1e-9) / DOWNSAMPLED_MIN_RADIUS_PX))))
+
+
+class DiskRenderer:
+    """The defocused albedo of a :class:`~core.hardware.microscope.SimulatedMicroscope` under
+    the geometric PSF (``Optics.psf == "disk"``), per pixel from the depth each pixel sees."""
+
+    def __init__(self, microscope: SimulatedMicroscope):
+        o = microscope.config.optics
+        self.microscope = microscope
+        self.radius_px_per_m = 2.0 * o.defocus_px_per_m
+        """Disk radius per metre of defocus: twice the Gaussian's sigma slope (r = 2 sigma)."""
+        self.alpha_px = self.radius_px_per_m * o.spherical_aberration_m
+        u, v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
+        self._grid = np.stack([u.ravel(), v.ravel()], axis=1)
+
+    def zeta_grid(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Signed disk radius 2 m (Z - Z_focus) (px) on a 13 x 17 grid over the view."""
+        m = self.microscope
+        return self.radius_px_per_m * (m.depth(T_cD, self._grid) - m.focus_depth_m)
+
+    def defocused_albedo(self, T_cD: NDArray[np.float64]) -> NDArray[np.float32]:
+        """The sharp albedo blurred by the disk PSF of each pixel's defocus."""
+        zeta = self.zeta_grid(T_cD)
+        lo, hi = float(zeta.min()), float(zeta.max())
+        if hi - lo < UNIFORM_SPREAD_PX:
+            zeta_mean = 0.5 * (lo + hi)
+            f = downsampling(abs(zeta_mean) + abs(self.alpha_px))
+            offset = 0.25 if f > 1 else 0.0
+            kernel = blended_kernel(zeta_mean / f, self.alpha_px / f, offset)
+            return self._blurred(T_cD, [kernel], f)[0]
+        return self._uneven(T_cD, zeta.reshape(13, 17).astype(np.float32), lo, hi)
+
+    def _uneven(
+        self, T_cD: NDArray[np.float64], zeta: NDArray[np.float32], lo: float, hi: float
+    ) -> NDArray[np.float32]:
+        """Per-pixel blur: the scene at every level from below ``lo`` to above ``hi``, blended
+        per pixel by the variance weight of the pixel's own radius."""
+        nearest = 0.0 if lo < 0 < hi else min(abs(lo), abs(hi))
+        f = downsampling(nearest + abs(self.alpha_px))
+        alpha = self.alpha_px / f
+        indices = list(range(math.floor(level_position(lo / f)), math.floor(level_position(hi / f)) + 2))
+        levels = [level_value(i) for i in indices]
+        stack = self._blurred(T_cD, [defocus_kernel(z, alpha) for z in levels], f)
+        zeta_map = cv2.resize(zeta / f, (stack[0].shape[1], stack[0].shape[0]), interpolation=cv2.INTER_LINEAR)
+        target = spot_variance_px2(zeta_map, alpha) - (0.25 if f > 1 else 0.0)
+        out = stack[0].copy()
+        for k in range(1, len(levels)):
+            v0, v1 = (float(spot_variance_px2(z, alpha)) for z in levels[k - 1 : k + 1])
+            w = np.clip((target - v0) / (v1 - v0), 0.0, 1.0) if v1 != v0 else np.full_like(zeta_map, 0.5)
+            w[zeta_map < levels[k - 1]] = 0.0
+            w[zeta_map >= levels[k]] = 1.0
+            out += w.astype(np.float32) * (stack[k] - stack[k - 1])
+        return out
+
+    def _blurred(
+        self, T_cD: NDArray[np.float64], kernels: list[NDArray[np.float32]], f: int
+    ) -> list[NDArray[np.float32]]:
+        """The view convolved with each kernel (in pixels of a scene downsampled by ``f``),
+        from a scene warped far enough beyond the view's edge that no light is missing."""
+        m = self.microscope
+        reach = max(k.shape[0] // 2 for k in kernels) * f
+        margin = reach + 2 * f + 1
+        scene = m.sharp_albedo(T_cD, margin)
+        h, w = scene.shape
+        if f > 1:
+            pad_h, pad_w = -h % f, -w % f
+            scene = cv2.copyMakeBorder(scene, 0, pad_h, 0, pad_w, cv2.BORDER_REPLICATE)
+            scene = cv2.resize(scene, ((w + pad_w) // f, (h + pad_h) // f), interpolation=cv2.INTER_AREA)
+        view = (slice(margin, margin + m.height), slice(margin, margin + m.width))
+        out = []
+        for kernel in kernels:
+            blurred = cv2.filter2D(scene, cv2.CV_32F, kernel, borderType=cv2.BORDER_REFLECT)
+            if f > 1:
+                blurred = cv2.resize(blurred, (scene.shape[1] * f, scene.shape[0] * f), interpolation=cv2.INTER_LINEAR)
+            out.append(np.ascontiguousarray(blurred[view]))
+        return out

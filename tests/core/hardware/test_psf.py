@@ -1,0 +1,164 @@
+"""Tests for core.hardware.psf: the geometric defocus PSF and the disk renderer."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.special import j1
+
+from core.hardware import psf
+from core.hardware.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
+from core.hardware.optics import preset
+from core.servo.config import TrialConfig
+from core.trial import build_microscope
+from tests.conftest import SMALL_H, SMALL_W
+
+TODAYS_RENDERS_SHA256 = "f8ba8862922c210ab7cce73c7273ca48379522f7f39c63ea6a4c5ff0fa93339c"
+"""Four noisy 320 x 240 renders (level, shifted, 2 mm out of focus, tilted) of the code before
+the disk PSF existed (999d0ba)."""
+POSES = [
+    np.zeros(6),
+    np.array([1e-4, -2e-4, 5e-4, 0, 0, 0.02]),
+    np.array([0, 0, 2e-3, 0, 0, 0]),
+    np.array([0, 0, 3e-5, 1.7e-3, 0, 0]),
+]
+
+
+def _moments(kernel):
+    half = kernel.shape[0] // 2
+    y, x = np.mgrid[-half : half + 1, -half : half + 1]
+    return float((kernel * x).sum()), float((kernel * x**2).sum())
+
+
+@pytest.mark.parametrize("zeta, alpha", [(0.0, 0.0), (0.3, 0.0), (-2.5, 0.0), (10.0, 0.0), (7.0, 3.0), (-7.0, 3.0)])
+def test_the_psf_sums_to_one_and_is_centred(zeta, alpha):
+    kernel = psf.defocus_kernel(zeta, alpha)
+    assert kernel.sum() == pytest.approx(1.0, abs=1e-5)
+    assert np.all(kernel >= 0) and kernel.shape[0] % 2 == 1
+    assert _moments(kernel)[0] == pytest.approx(0.0, abs=1e-4)
+
+
+@pytest.mark.parametrize("zeta", [1.0, 4.0, 10.0, -10.0])
+def test_the_disk_has_radius_zeta(zeta):
+    kernel = psf.defocus_kernel(zeta)
+    half = kernel.shape[0] // 2
+    y, x = np.mgrid[-half : half + 1, -half : half + 1]
+    r = np.hypot(x, y)
+    assert np.all(kernel[r > abs(zeta) + 0.75] == 0)  # nothing beyond the rim (and the pixel's half diagonal)
+    assert np.all(kernel[r < abs(zeta) - 0.75] == pytest.approx(1 / (math.pi * zeta**2), rel=0.02))
+    # a uniform disk's per-axis variance r^2 / 4, plus the pixel area's 1/12 (which a disk of
+    # a pixel or so, sampled on the pixel grid, only roughly adds)
+    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4 + 1 / 12, rel=0.01 if abs(zeta) > 3 else 0.25)
+
+
+@pytest.mark.parametrize("name, defocus_m", [("paper-zoom", 2e-3), ("objective-10x", 2e-5), ("telecentric-1x", -1e-3)])
+def test_the_renderer_radius_follows_defocus_and_na(name, defocus_m):
+    lens = preset(name)
+    microscope = SimulatedMicroscope.__new__(SimulatedMicroscope)  # only the optics are read
+    microscope.config = MicroscopeConfig(optics=replace(lens.optics(), width_px=32, height_px=24))
+    renderer = psf.DiskRenderer(microscope)
+    expected = defocus_m * math.tan(math.asin(lens.numerical_aperture)) / lens.pixel_m
+    assert renderer.radius_px_per_m * defocus_m == pytest.approx(expected)
+
+
+def test_the_otf_is_the_analytic_disks():
+    """|FFT| of the kernel against 2 J1(x) / x, x = 2 pi f r, times the pixel's sinc."""
+    r, n = 10.0, 256
+    padded = np.zeros((n, n))
+    kernel = psf.defocus_kernel(r)
+    padded[: kernel.shape[0], : kernel.shape[1]] = kernel
+    padded = np.roll(padded, (-(kernel.shape[0] // 2), -(kernel.shape[1] // 2)), axis=(0, 1))
+    otf = np.fft.fft2(padded).real[0, : n // 4]  # along one axis, up to 0.25 cycles/px
+    f = np.arange(n // 4) / n
+    x = 2 * np.pi * f * r
+    analytic = np.where(x > 0, 2 * j1(np.maximum(x, 1e-12)) / np.maximum(x, 1e-12), 1.0) * np.sinc(f)
+    assert np.max(np.abs(otf - analytic)) < 0.01
+    assert np.min(otf) < -0.1  # the disk's OTF rings negative, unlike the Gaussian's
+
+
+def test_spherical_aberration_makes_the_two_sides_of_focus_differ():
+    above, below = psf.defocus_kernel(-6.0, 3.0), psf.defocus_kernel(6.0, 3.0)
+    for zeta, kernel in ((-6.0, above), (6.0, below)):
+        assert _moments(kernel)[1] == pytest.approx(psf.spot_variance_px2(zeta, 3.0) + 1 / 12, rel=0.02)
+    assert _moments(above)[1] > 1.5 * _moments(below)[1]
+    plain_above, plain_below = psf.defocus_kernel(-6.0), psf.defocus_kernel(6.0)
+    np.testing.assert_array_equal(plain_above, plain_below)
+
+
+@pytest.mark.parametrize("zeta, offset", [(5.1, 0.0), (-4.4, 0.0), (9.3, 0.25), (-11.7, 0.25)])
+def test_blending_cached_levels_keeps_the_variance(zeta, offset):
+    kernel = psf.blended_kernel(zeta, 0.0, offset)
+    assert kernel.sum() == pytest.approx(1.0, abs=1e-5)
+    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4 - offset + 1 / 12, rel=0.01)
+
+
+def test_the_levels_invert():
+    for index in (-40, -17, -16, -3, 0, 5, 16, 30):
+        assert psf.level_position(psf.level_value(index)) == pytest.approx(index)
+
+
+@pytest.fixture(scope="module")
+def todays():
+    """Today's default microscope (320 x 240, with noise) over the procedural die."""
+    return build_microscope(TrialConfig.build(noise=1.0, width_px=SMALL_W, height_px=SMALL_H))
+
+
+def test_the_default_render_is_todays_byte_for_byte(todays):
+    assert Optics().psf == "gaussian"
+    m = todays
+    m.reseed(m.config.seed)
+    digest = hashlib.sha256()
+    for q in POSES:
+        digest.update(m.render(q).tobytes())
+    assert digest.hexdigest() == TODAYS_RENDERS_SHA256
+
+
+@pytest.fixture(scope="module")
+def disk_and_gaussian(todays):
+    die = todays.die
+    optics = replace(preset("paper-zoom").optics(), width_px=SMALL_W, height_px=SMALL_H)
+    return tuple(
+        SimulatedMicroscope(die, MicroscopeConfig(optics=replace(optics, psf=p), sensor=Sensor(noise_scale=0.0)))
+        for p in ("disk", "gaussian")
+    )
+
+
+def _albedo(microscope, q):
+    return microscope.defocused_albedo(microscope.die_in_camera(np.asarray(q, float)))
+
+
+def test_disk_renders_agree_with_the_gaussian_in_focus_and_keep_the_light(disk_and_gaussian):
+    disk, gaussian = disk_and_gaussian
+    np.testing.assert_array_equal(_albedo(disk, POSES[0]), _albedo(gaussian, POSES[0]))
+    for z in (2e-4, 2e-3):
+        d, g = _albedo(disk, [0, 0, z, 0, 0, 0]), _albedo(gaussian, [0, 0, z, 0, 0, 0])
+        assert d.mean() == pytest.approx(g.mean(), abs=2e-3)
+        assert 1e-3 < np.sqrt(np.mean((d - g) ** 2)) < 0.05  # the same blur width, not the same shape
+
+
+def _gradient_energy(image):
+    return float(np.mean(np.diff(image, axis=0) ** 2) + np.mean(np.diff(image, axis=1) ** 2))
+
+
+def test_a_tilted_die_is_blurred_per_pixel(disk_and_gaussian):
+    """Tilted by 2 degrees about x, the rows nearer focus keep more detail than the level die's
+    and those farther away less; the focal plane crossing the view (z = 0) takes the
+    zero-crossing path."""
+    disk = disk_and_gaussian[0]
+    tilt = math.radians(2.0)
+    for z in (5e-4, 0.0):
+        level = _albedo(disk, [0, 0, z, 0, 0, 0])
+        q = np.array([0, 0, z, tilt, 0, 0])
+        tilted = _albedo(disk, q)
+        assert np.all(np.isfinite(tilted)) and tilted.shape == level.shape
+        if z == 0.0:
+            continue
+        zeta = np.abs(disk._disk.zeta_grid(disk.die_in_camera(q)).reshape(13, 17))
+        bands = (slice(0, SMALL_H // 4), slice(-SMALL_H // 4, None))
+        ratios = [_gradient_energy(tilted[b]) / _gradient_energy(level[b]) for b in bands]
+        sharper_top = zeta[0].mean() < zeta[-1].mean()
+        assert (ratios[0] > 1.02 and ratios[1] < 0.98) if sharper_top else (ratios[0] < 0.98 and ratios[1] > 1.02)
