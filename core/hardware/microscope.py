@@ -212,7 +212,7 @@ class SimulatedMicroscope:
         self.K = self.camera_model.K
         grid_u, grid_v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
         self._grid = np.stack([grid_u.ravel(), grid_v.ravel()], axis=1)
-        self._disk = DiskRenderer(self) if o.psf == "disk" else None
+        self._disk = DiskRenderer(self, o.defocus_px_per_m, o.spherical_aberration_m) if o.psf == "disk" else None
 
     # -- geometry ------------------------------------------------------------------------
     def die_in_camera(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -324,13 +324,13 @@ class SimulatedMicroscope:
             assert self._mips is not None  # large is empty without mips
             f = 2 ** int(math.floor(math.log2(min(large) / DOWNSAMPLED_MIN_SIGMA_PX)))
             f = min(f, int(4 * 2 ** (len(self._mips) - 1) / self._texels_per_px))  # the coarsest mip's pitch
-            coarse, grid_margin = self._mip_grid(T_cD, f, blur_margin_px(max(large)))
+            coarse, grid_margin = self.mip_grid(T_cD, f, blur_margin_px(max(large)))
         return [
             self._mip_blur(coarse, f, grid_margin, s) if use_mip else next(blurred)[view]
             for s, use_mip in zip(sigmas_px, mip)
         ]
 
-    def _mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]:
+    def mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]:
         """The scene on a grid of pitch f px reaching ``reach_px`` beyond the view (rounded
         up to whole cells: the margin returned), area-averaged from a grid 4x finer warped
         from the texture's mip level of that pitch."""
@@ -356,9 +356,13 @@ class SimulatedMicroscope:
         return cv2.resize(fine, (gw // 4, gh // 4), interpolation=cv2.INTER_AREA), margin
 
     def _mip_blur(self, coarse: NDArray[np.float32], f: int, margin: int, sigma_px: float) -> NDArray[np.float32]:
-        """The view blurred by ``sigma_px`` from a :meth:`_mip_grid` grid of pitch ``f``."""
+        """The view blurred by ``sigma_px`` from a :meth:`mip_grid` grid of pitch ``f``."""
         # The area steps and the bilinear upsampling add f^2 / 4 px^2 of variance, as in gaussian_blur.
         coarse = cv2.GaussianBlur(coarse, (0, 0), math.sqrt((sigma_px / f) ** 2 - 0.25), borderType=cv2.BORDER_REFLECT)
+        return self.grid_to_view(coarse, f, margin)
+
+    def grid_to_view(self, coarse: NDArray[np.float32], f: int, margin: int) -> NDArray[np.float32]:
+        """The view upsampled bilinearly from a :meth:`mip_grid` grid of pitch ``f``."""
         # coarse pixel c's centre sits at view coordinate f c + (f - 1) / 2 - margin
         c = (margin - (f - 1) / 2) / f
         return cv2.warpAffine(
@@ -368,6 +372,10 @@ class SimulatedMicroscope:
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,
         )
+
+    def mip_downsampling_limit(self) -> int:
+        """The largest grid pitch f :meth:`mip_grid` serves (the coarsest mip's), 0 without mips."""
+        return 0 if self._mips is None else int(4 * 2 ** (len(self._mips) - 1) / self._texels_per_px)
 
     def _small_blur(self, T_cD: NDArray[np.float64], var_grid: NDArray[np.float32]) -> NDArray[np.float32]:
         """The view blurred per pixel by variance v < 0.49 px^2 (from the 13 x 17 grid): the

@@ -26,14 +26,11 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-
-if TYPE_CHECKING:
-    from core.hardware.microscope import SimulatedMicroscope
 
 FINE_STEP_PX = 0.25
 """Spacing of the blur levels (disk radius, px) up to :data:`FINE_LIMIT_PX`."""
@@ -50,6 +47,8 @@ PUPIL_SAMPLES = 1 << 18
 RADIAL_BINS = 4096
 SUPERSAMPLING = 16
 """Sub-pixels per pixel side a kernel is integrated over (the pixel's area)."""
+DIRECT_TILE_PX = 11
+"""OpenCV's filter2D convolves float kernels of fewer than 130 taps directly (11 x 11 does)."""
 _FINE_LEVELS = round(FINE_LIMIT_PX / FINE_STEP_PX)
 
 
@@ -127,17 +126,35 @@ def downsampling(extent_px: float) -> int:
     return 2 ** max(0, int(math.floor(math.log2(max(extent_px, 1e-9) / DOWNSAMPLED_MIN_RADIUS_PX))))
 
 
-class DiskRenderer:
-    """The defocused albedo of a :class:`~core.hardware.microscope.SimulatedMicroscope` under
-    the geometric PSF (``Optics.psf == "disk"``), per pixel from the depth each pixel sees."""
+class Scene(Protocol):
+    """What :class:`DiskRenderer` reads of a :class:`~core.hardware.microscope.SimulatedMicroscope`."""
 
-    def __init__(self, microscope: SimulatedMicroscope):
-        o = microscope.config.optics
-        self.microscope = microscope
-        self.radius_px_per_m = 2.0 * o.defocus_px_per_m
+    width: int
+    height: int
+    focus_depth_m: float
+
+    def depth(self, T_cD: NDArray[np.float64], uv: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+    def sharp_albedo(self, T_cD: NDArray[np.float64], margin_px: int = 0) -> NDArray[np.float32]: ...
+
+    def mip_grid(self, T_cD: NDArray[np.float64], f: int, reach_px: int) -> tuple[NDArray[np.float32], int]: ...
+
+    def mip_downsampling_limit(self) -> int: ...
+
+    def grid_to_view(self, coarse: NDArray[np.float32], f: int, margin: int) -> NDArray[np.float32]: ...
+
+
+class DiskRenderer:
+    """The defocused albedo of a :class:`Scene` under the geometric PSF (``Optics.psf ==
+    "disk"``), per pixel from the depth each pixel sees; ``defocus_px_per_m`` is m of eq. 15
+    and ``spherical_aberration_m`` the longitudinal aberration delta."""
+
+    def __init__(self, scene: Scene, defocus_px_per_m: float, spherical_aberration_m: float = 0.0):
+        self.microscope = scene
+        self.radius_px_per_m = 2.0 * defocus_px_per_m
         """Disk radius per metre of defocus: twice the Gaussian's sigma slope (r = 2 sigma)."""
-        self.alpha_px = self.radius_px_per_m * o.spherical_aberration_m
-        u, v = np.meshgrid(np.linspace(0, o.width_px - 1, 17), np.linspace(0, o.height_px - 1, 13))
+        self.alpha_px = self.radius_px_per_m * spherical_aberration_m
+        u, v = np.meshgrid(np.linspace(0, scene.width - 1, 17), np.linspace(0, scene.height - 1, 13))
         self._grid = np.stack([u.ravel(), v.ravel()], axis=1)
 
     def zeta_grid(self, T_cD: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -183,9 +200,13 @@ class DiskRenderer:
         self, T_cD: NDArray[np.float64], kernels: list[NDArray[np.float32]], f: int
     ) -> list[NDArray[np.float32]]:
         """The view convolved with each kernel (in pixels of a scene downsampled by ``f``),
-        from a scene warped far enough beyond the view's edge that no light is missing."""
+        from a scene reaching far enough beyond the view's edge that no light is missing: from
+        f = 4 on the microscope's mip grid, else a full-resolution warp area-downsampled."""
         m = self.microscope
         reach = max(k.shape[0] // 2 for k in kernels) * f
+        if 4 <= f <= m.mip_downsampling_limit():
+            coarse, grid_margin = m.mip_grid(T_cD, f, reach)
+            return [m.grid_to_view(convolve(coarse, kernel), f, grid_margin) for kernel in kernels]
         margin = reach + 2 * f + 1
         scene = m.sharp_albedo(T_cD, margin)
         h, w = scene.shape
@@ -196,8 +217,31 @@ class DiskRenderer:
         view = (slice(margin, margin + m.height), slice(margin, margin + m.width))
         out = []
         for kernel in kernels:
-            blurred = cv2.filter2D(scene, cv2.CV_32F, kernel, borderType=cv2.BORDER_REFLECT)
+            blurred = convolve(scene, kernel)
             if f > 1:
                 blurred = cv2.resize(blurred, (scene.shape[1] * f, scene.shape[0] * f), interpolation=cv2.INTER_LINEAR)
             out.append(np.ascontiguousarray(blurred[view]))
         return out
+
+
+def convolve(image: NDArray[np.float32], kernel: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``image`` convolved with the odd, symmetric ``kernel``, in tiles of at most
+    :data:`DIRECT_TILE_PX` square: OpenCV convolves those directly, larger ones by a DFT that is
+    several times slower at these sizes. Pixels within half the kernel of the edge are not
+    valid (the callers crop them)."""
+    n = kernel.shape[0]
+    if n <= DIRECT_TILE_PX:
+        return cv2.filter2D(image, cv2.CV_32F, kernel, borderType=cv2.BORDER_REFLECT)
+    c, (h, w) = n // 2, image.shape
+    out = np.zeros_like(image)
+    for r0 in range(0, n, DIRECT_TILE_PX):
+        for c0 in range(0, n, DIRECT_TILE_PX):
+            tile = np.ascontiguousarray(kernel[r0 : r0 + DIRECT_TILE_PX, c0 : c0 + DIRECT_TILE_PX])
+            if not tile.any():
+                continue
+            part = cv2.filter2D(image, cv2.CV_32F, tile, anchor=(0, 0), borderType=cv2.BORDER_REFLECT)
+            dy, dx = r0 - c, c0 - c  # out[y, x] += part[y + dy, x + dx]
+            out[max(0, -dy) : h - max(0, dy), max(0, -dx) : w - max(0, dx)] += part[
+                max(0, dy) : h - max(0, -dy), max(0, dx) : w - max(0, -dx)
+            ]
+    return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -58,9 +59,8 @@ def test_the_disk_has_radius_zeta(zeta):
 @pytest.mark.parametrize("name, defocus_m", [("paper-zoom", 2e-3), ("objective-10x", 2e-5), ("telecentric-1x", -1e-3)])
 def test_the_renderer_radius_follows_defocus_and_na(name, defocus_m):
     lens = preset(name)
-    microscope = SimulatedMicroscope.__new__(SimulatedMicroscope)  # only the optics are read
-    microscope.config = MicroscopeConfig(optics=replace(lens.optics(), width_px=32, height_px=24))
-    renderer = psf.DiskRenderer(microscope)
+    optics = lens.optics()
+    renderer = psf.DiskRenderer(SimpleNamespace(width=32, height=24), optics.defocus_px_per_m)
     expected = defocus_m * math.tan(math.asin(lens.numerical_aperture)) / lens.pixel_m
     assert renderer.radius_px_per_m * defocus_m == pytest.approx(expected)
 
