@@ -76,15 +76,40 @@ def spot_variance_px2(zeta_px: float | NDArray, alpha_px: float) -> float | NDAr
 @lru_cache(maxsize=512)
 def defocus_kernel(zeta_px: float, alpha_px: float = 0.0) -> NDArray[np.float32]:
     """The geometric defocus PSF (odd square, sums to 1) at signed defocus radius ``zeta_px``
-    with spherical aberration ``alpha_px``: each pixel is the spot's density integrated over
+    with spherical aberration ``alpha_px``. Each pixel is the spot's density integrated over
     its area (:data:`SUPERSAMPLING`^2 sub-pixels), from :data:`PUPIL_SAMPLES` rays binned on
-    equal-area rings. Treat the result as read-only (it is cached)."""
+    equal-area rings. The result is then corrected to the spot's own variance per axis
+    (:func:`spot_variance_px2`), because the pixel is already counted in the in-focus blur. A
+    spot larger than that variance is blended with a delta; a smaller one is widened by the
+    3-tap kernel (a, 1 - 2a, a) of :func:`core.blur.gaussian_blur`. Without the correction, a
+    spot under half a pixel would fall inside its pixel and not blur at all (a dead zone around
+    focus). Treat the result
+    as read-only (it is cached)."""
+    area = _area_kernel(zeta_px, alpha_px)
+    half = area.shape[0] // 2
+    x2 = (np.arange(-half, half + 1) ** 2).astype(np.float64)
+    have, want = float(area.sum(axis=0) @ x2), float(spot_variance_px2(zeta_px, alpha_px))
+    if have >= want:
+        kernel = area * (want / have if have > 0 else 1.0)
+        kernel[half, half] += 1.0 - kernel.sum()
+    else:
+        a = 0.5 * (want - have)
+        tap = np.array([a, 1.0 - 2.0 * a, a])
+        kernel = cv2.filter2D(np.pad(area, 1), cv2.CV_64F, np.outer(tap, tap), borderType=cv2.BORDER_CONSTANT)
+    out = (kernel / kernel.sum()).astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+def _area_kernel(zeta_px: float, alpha_px: float) -> NDArray[np.float64]:
+    """The spot's density integrated over each pixel, normalised (a 1 x 1 delta when the spot
+    is too small for the sub-pixel grid)."""
     t = (np.arange(PUPIL_SAMPLES) + 0.5) / PUPIL_SAMPLES  # rho^2, equal-area pupil rings
     r2 = t * (zeta_px - alpha_px * t) ** 2
     r2_max = float(r2.max())
     half = int(math.ceil(math.sqrt(r2_max) + 0.5))
     if r2_max < 1e-12 or half == 0:
-        return np.ones((1, 1), np.float32)
+        return np.ones((1, 1))
     bin_r2 = r2_max * (1 + 1e-9) / RADIAL_BINS
     counts = np.bincount(np.minimum((r2 / bin_r2).astype(np.int64), RADIAL_BINS - 1), minlength=RADIAL_BINS)
     density = np.append(counts / (PUPIL_SAMPLES * math.pi * bin_r2), 0.0)  # per px^2; 0 beyond the spot
@@ -93,11 +118,7 @@ def defocus_kernel(zeta_px: float, alpha_px: float = 0.0) -> NDArray[np.float32]
     rr = sub[:, None] ** 2 + sub[None, :] ** 2
     values = density[np.minimum((rr / bin_r2).astype(np.int64), RADIAL_BINS)]
     kernel = values.reshape(n, SUPERSAMPLING, n, SUPERSAMPLING).mean(axis=(1, 3))
-    if kernel.sum() <= 0:  # a spot smaller than the sub-pixel grid
-        return np.ones((1, 1), np.float32)
-    out = (kernel / kernel.sum()).astype(np.float32)
-    out.setflags(write=False)
-    return out
+    return kernel / kernel.sum() if kernel.sum() > 0 else np.ones((1, 1))
 
 
 def blended_kernel(zeta_px: float, alpha_px: float, variance_offset_px2: float = 0.0) -> NDArray[np.float32]:

@@ -43,17 +43,23 @@ def test_the_psf_sums_to_one_and_is_centred(zeta, alpha):
     assert _moments(kernel)[0] == pytest.approx(0.0, abs=1e-4)
 
 
-@pytest.mark.parametrize("zeta", [1.0, 4.0, 10.0, -10.0])
+@pytest.mark.parametrize("zeta", [1.0, 2.5, 4.0, 10.0, -10.0])
 def test_the_disk_has_radius_zeta(zeta):
     kernel = psf.defocus_kernel(zeta)
     half = kernel.shape[0] // 2
     y, x = np.mgrid[-half : half + 1, -half : half + 1]
     r = np.hypot(x, y)
     assert np.all(kernel[r > abs(zeta) + 0.75] == 0)  # nothing beyond the rim (and the pixel's half diagonal)
-    assert np.all(kernel[r < abs(zeta) - 0.75] == pytest.approx(1 / (math.pi * zeta**2), rel=0.02))
-    # a uniform disk's per-axis variance r^2 / 4, plus the pixel area's 1/12 (which a disk of
-    # a pixel or so, sampled on the pixel grid, only roughly adds)
-    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4 + 1 / 12, rel=0.01 if abs(zeta) > 3 else 0.25)
+    if abs(zeta) >= 4:
+        assert np.all(kernel[(r < abs(zeta) - 0.75) & (r > 0)] == pytest.approx(1 / (math.pi * zeta**2), rel=0.03))
+    # a uniform disk's per-axis variance r^2 / 4 (the pixel's own area is the in-focus blur's)
+    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4, rel=1e-4)
+
+
+@pytest.mark.parametrize("zeta", [0.05, 0.2, 0.4, 0.6])
+def test_a_spot_under_a_pixel_still_blurs(zeta):
+    """A disk inside its pixel keeps its variance: no dead zone around focus."""
+    assert _moments(psf.defocus_kernel(zeta))[1] == pytest.approx(zeta**2 / 4, rel=1e-4)
 
 
 @pytest.mark.parametrize("name, defocus_m", [("paper-zoom", 2e-3), ("objective-10x", 2e-5), ("telecentric-1x", -1e-3)])
@@ -67,7 +73,7 @@ def test_the_renderer_radius_follows_defocus_and_na(name, defocus_m):
 
 def test_the_otf_is_the_analytic_disks():
     """|FFT| of the kernel against 2 J1(x) / x, x = 2 pi f r, times the pixel's sinc."""
-    r, n = 10.0, 256
+    r, n = 20.0, 256
     padded = np.zeros((n, n))
     kernel = psf.defocus_kernel(r)
     padded[: kernel.shape[0], : kernel.shape[1]] = kernel
@@ -83,7 +89,7 @@ def test_the_otf_is_the_analytic_disks():
 def test_spherical_aberration_makes_the_two_sides_of_focus_differ():
     above, below = psf.defocus_kernel(-6.0, 3.0), psf.defocus_kernel(6.0, 3.0)
     for zeta, kernel in ((-6.0, above), (6.0, below)):
-        assert _moments(kernel)[1] == pytest.approx(psf.spot_variance_px2(zeta, 3.0) + 1 / 12, rel=0.02)
+        assert _moments(kernel)[1] == pytest.approx(psf.spot_variance_px2(zeta, 3.0), rel=1e-4)
     assert _moments(above)[1] > 1.5 * _moments(below)[1]
     plain_above, plain_below = psf.defocus_kernel(-6.0), psf.defocus_kernel(6.0)
     np.testing.assert_array_equal(plain_above, plain_below)
@@ -93,7 +99,7 @@ def test_spherical_aberration_makes_the_two_sides_of_focus_differ():
 def test_blending_cached_levels_keeps_the_variance(zeta, offset):
     kernel = psf.blended_kernel(zeta, 0.0, offset)
     assert kernel.sum() == pytest.approx(1.0, abs=1e-5)
-    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4 - offset + 1 / 12, rel=0.01)
+    assert _moments(kernel)[1] == pytest.approx(zeta**2 / 4 - offset, rel=1e-3)
 
 
 def test_the_levels_invert():
