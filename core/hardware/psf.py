@@ -83,8 +83,7 @@ def defocus_kernel(zeta_px: float, alpha_px: float = 0.0) -> NDArray[np.float32]
     spot larger than that variance is blended with a delta; a smaller one is widened by the
     3-tap kernel (a, 1 - 2a, a) of :func:`core.blur.gaussian_blur`. Without the correction, a
     spot under half a pixel would fall inside its pixel and not blur at all (a dead zone around
-    focus). Treat the result
-    as read-only (it is cached)."""
+    focus). Treat the result as read-only (it is cached)."""
     area = _area_kernel(zeta_px, alpha_px)
     half = area.shape[0] // 2
     x2 = (np.arange(-half, half + 1) ** 2).astype(np.float64)

@@ -168,3 +168,16 @@ def test_a_tilted_die_is_blurred_per_pixel(disk_and_gaussian):
         ratios = [_gradient_energy(tilted[b]) / _gradient_energy(level[b]) for b in bands]
         sharper_top = zeta[0].mean() < zeta[-1].mean()
         assert (ratios[0] > 1.02 and ratios[1] < 0.98) if sharper_top else (ratios[0] < 0.98 and ratios[1] > 1.02)
+
+
+def test_spherical_aberration_renders_the_two_sides_of_focus_differently(disk_and_gaussian):
+    disk = disk_and_gaussian[0]
+    optics = replace(disk.config.optics, spherical_aberration_m=0.5e-3)
+    aberrated = SimulatedMicroscope(disk.die, replace(disk.config, optics=optics))
+
+    def asymmetry(microscope):
+        above, below = (_gradient_energy(_albedo(microscope, [0, 0, z, 0, 0, 0])) for z in (0.4e-3, -0.4e-3))
+        return above / below
+
+    assert abs(math.log(asymmetry(disk))) < 0.05
+    assert abs(math.log(asymmetry(aberrated))) > 0.3
