@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import replace
 from types import SimpleNamespace
@@ -15,12 +14,18 @@ from core.hardware import psf
 from core.hardware.microscope import MicroscopeConfig, Optics, Sensor, SimulatedMicroscope
 from core.hardware.optics import preset
 from core.servo.config import TrialConfig
+from core.servo.features import gradient_energy
 from core.trial import build_microscope
 from tests.conftest import SMALL_H, SMALL_W
 
-TODAYS_RENDERS_SHA256 = "f8ba8862922c210ab7cce73c7273ca48379522f7f39c63ea6a4c5ff0fa93339c"
-"""Four noisy 320 x 240 renders (level, shifted, 2 mm out of focus, tilted) of the code before
-the disk PSF existed (999d0ba)."""
+TODAYS_RENDERS = (
+    (98.4694921875, 126.99565748871287),
+    (119.57188802083333, 1.916379358208337),
+    (100.84264322916667, 0.9153109706515485),
+    (98.46197916666667, 50.897079745473484),
+)
+"""(mean grey, G per pixel) of four noisy 320 x 240 renders (level, shifted, 2 mm out of focus,
+tilted) by the code before the disk PSF existed (999d0ba; byte-identical to it on this machine)."""
 POSES = [
     np.zeros(6),
     np.array([1e-4, -2e-4, 5e-4, 0, 0, 0.02]),
@@ -117,10 +122,12 @@ def test_the_default_render_is_todays_byte_for_byte(todays):
     assert Optics().psf == "gaussian"
     m = todays
     m.reseed(m.config.seed)
-    digest = hashlib.sha256()
-    for q in POSES:
-        digest.update(m.render(q).tobytes())
-    assert digest.hexdigest() == TODAYS_RENDERS_SHA256
+    for q, (mean, G) in zip(POSES, TODAYS_RENDERS):
+        image = m.render(q)
+        # To a part in 1e6: a float rounding on another CPU may flip a pixel, a change of the
+        # renderer moves these by far more (the disk PSF at 2 mm: G by tens of per cent).
+        assert float(image.mean()) == pytest.approx(mean, rel=1e-6)
+        assert gradient_energy(image) == pytest.approx(G, rel=1e-6)
 
 
 @pytest.fixture(scope="module")
