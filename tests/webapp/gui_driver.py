@@ -1,6 +1,6 @@
 """Drive the lab's GUI handles from Python the way viser does, and wait for their effects.
 
-Setting ``handle.value`` is viser's public way to change a widget from the server: it calls the
+Setting ``handle.value`` (a number box's ``value``: typing it) is viser's public way to change a widget from the server: it calls the
 widget's update callbacks (for buttons: its click callbacks), scheduling ``async`` ones on
 viser's event loop. The transform gizmo has no such setter for its drag callbacks, so
 :meth:`GuiDriver.drag_gizmo` calls its registered callbacks with the event viser would build.
@@ -26,9 +26,15 @@ class GuiDriver:
         self.loop = app.server.get_event_loop()
 
     def barrier(self) -> None:
-        """Wait until every callback already scheduled on viser's loop has run."""
+        """Wait until every callback already scheduled on viser's loop has run, then apply the
+        typed numbers at once (as the pause in typing would, a little later)."""
         asyncio.run_coroutine_threadsafe(asyncio.sleep(0), self.loop).result(10)
         asyncio.run_coroutine_threadsafe(asyncio.sleep(0), self.loop).result(10)
+
+        async def flush() -> None:
+            self.app.panels.widgets.flush()
+
+        asyncio.run_coroutine_threadsafe(flush(), self.loop).result(10)
 
     def settle(self) -> LabSnapshot:
         """Callbacks run, the lab applied their commands, the widgets show the result."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from core.servo.config import TrialConfig
 from core.servo.laws import LAWS
 
 Method = str
@@ -120,6 +121,13 @@ class SetSpeed:
     """None: as fast as possible."""
 
 
+@dataclass(frozen=True)
+class LoadConfig:
+    """A whole trial's configuration (from a TOML file): re-arms the trial with it, light steps included."""
+
+    config: TrialConfig
+
+
 Command = (
     Start
     | Pause
@@ -138,6 +146,7 @@ Command = (
     | SetLightCompensation
     | SetNoise
     | SetSpeed
+    | LoadConfig
 )
 
 

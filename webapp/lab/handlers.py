@@ -78,6 +78,7 @@ def _set_noise(m: LabModel, cmd: c.SetNoise) -> None:
     m.runner.set_noise(scale)
     m.config = m.config.updated(noise=scale)
     m.note("noise", scale)
+    m.show_start_frame()
 
 
 def _set_light_compensation(m: LabModel, cmd: c.SetLightCompensation) -> None:
@@ -97,7 +98,11 @@ def _choose_preset(m: LabModel, cmd: c.ChoosePreset) -> None:
 
 
 def _random_start(m: LabModel, cmd: c.RandomStart) -> None:
+    """A random start drops the light steps of the preset it replaces (those the user scheduled stay)."""
+    preset = SCENARIOS.get(m.config.scenario.name)
     random_start(m)
+    if preset is not None:
+        m.lighting.schedule = tuple(s for s in m.lighting.schedule if s not in preset.light_steps)
 
 
 def _set_desired_axis(m: LabModel, cmd: c.SetDesiredAxis) -> None:
@@ -117,10 +122,12 @@ def _set_light(m: LabModel, cmd: c.SetLight) -> None:
     level = c.light_level(cmd.level)
     m.lighting.set(level, by_lab=False)
     m.config = m.config.updated(light_level=level)
+    m.show_start_frame()
 
 
 def _light_step_now(m: LabModel, cmd: c.LightStepNow) -> None:
     m.lighting.set(c.light_level(cmd.level), by_lab=True)
+    m.show_start_frame()
     m.notices.post("Light step", f"light level {m.lighting.level:.2f} from iteration {m.runner.iteration}")
 
 
@@ -134,6 +141,15 @@ def _schedule_light_step(m: LabModel, cmd: c.ScheduleLightStep) -> None:
         m.notices.post(
             "Light step scheduled", f"iteration {it} has passed in this trial; the step applies from the next Reset"
         )
+
+
+def _load_config(m: LabModel, cmd: c.LoadConfig) -> None:
+    """Re-arm with a loaded configuration; its light steps become the lab's schedule."""
+    if cmd.config.method not in c.METHODS:
+        raise ValueError(f"method must be one of {', '.join(c.METHODS)}, not {cmd.config.method!r}")
+    m.reset(cmd.config.updated(light_steps=()))
+    m.lighting.schedule = tuple(cmd.config.light_steps)
+    m.notices.post("Configuration loaded", f"{cmd.config.scenario.name} · {cmd.config.method}: press Start")
 
 
 def _clear_light_steps(m: LabModel, cmd: c.ClearLightSteps) -> None:
@@ -158,4 +174,5 @@ _HANDLERS: dict[type, Callable[[LabModel, Any], None]] = {
     c.LightStepNow: _light_step_now,
     c.ScheduleLightStep: _schedule_light_step,
     c.ClearLightSteps: _clear_light_steps,
+    c.LoadConfig: _load_config,
 }

@@ -18,7 +18,7 @@ from core.trial import ServoRunner
 from webapp.lab.lighting import Lighting
 from webapp.lab.notices import Noticeboard
 from webapp.lab.pace import Pace
-from webapp.lab.records import TrialRecorder
+from webapp.lab.records import PastTrials, TrialRecorder
 from webapp.lab.settings import LabSettings
 from webapp.lab.snapshot import LabSnapshot, LabStatics
 from webapp.lab.trail import Trail
@@ -48,6 +48,7 @@ class LabModel:
         self.lighting = Lighting(self.runner, SCENARIOS[settings.scenario].light_steps)
         self.notices = Noticeboard(settings.notices_kept)
         self.recorder = TrialRecorder(settings.records_dir, self.notices)
+        self.past_trials = PastTrials(settings.trials_kept)
         self.pace = Pace(settings.iterations_per_s)
         self.start_box = settings.random_start
         self.rng = np.random.default_rng(settings.seed)
@@ -61,19 +62,31 @@ class LabModel:
         self._version = 0
         self._record_times: list[float] = []
         self._trail = Trail()
+        self.commands_applied = 0
+        """How many posted commands the servo thread has applied (:meth:`LabState.post`'s tickets)."""
+        self._final_error: tuple[float, ...] | None = None
+        self._start_frame: NDArray[np.uint8] | None = None
+        self._shown_error: tuple[NDArray, NDArray, NDArray[np.float32] | None] | None = None
+        self.show_start_frame()
 
     def compute_z_sweep(self) -> None:
         """The G-vs-z curve (Fig. 3), then the trial re-armed to re-seed the noise after its renders."""
         self.sweep = z_sweep(self.runner.microscope)
         self.busy = None
         self.runner.reset(self.config)
+        self.show_start_frame()
 
     def reset(self, config: TrialConfig) -> None:
         """Re-arm: new trial with ``config`` (the current state is kept if it is refused)."""
         r = self.runner
         before = r.summary() if r.records else None
+        old = (self.trial_id, self.config, list(r.records))
         r.reset(config)  # raises UnreachablePose before changing anything
         self.recorder.close("re-armed before it ended", r.summary if before is None else lambda: before)
+        if before is not None:
+            self.past_trials.keep(*old, before)
+        self._final_error = None
+        self.show_start_frame()
         self.config = config
         self.running = False
         self.trial_id += 1
@@ -102,12 +115,45 @@ class LabModel:
             self.recorder.append(rec, self.config, self.trial_id, self.lighting.schedule)
         if r.done:
             self.running = False
-            self.recorder.close("converged" if r.converged else "stopped", r.summary)
+            summary = r.summary()
+            self._final_error = tuple(float(v) for v in summary["final_error"].values())
+            self.recorder.close("converged" if r.converged else "stopped", lambda: summary)
+            self.past_trials.keep(self.trial_id, self.config, r.records, summary)
             self.notices.post(
                 "Trial converged" if r.converged else "Trial stopped",
                 f"iteration {r.iteration}: {r.stop_reason}",
                 "info" if r.converged else "warning",
             )
+
+    def show_start_frame(self) -> None:
+        """The frame at the stage's pose before the first iteration grabs one, so that the images
+        are current from the first load and after each reset. Rendered noiseless: the trial's
+        noise draws stay those of a run without the lab (the CLI's, for the same seed)."""
+        r = self.runner
+        if r.iteration != 0:
+            return
+        mic = r.microscope
+        scale = mic.noise_scale
+        mic.noise_scale = 0.0
+        try:
+            self._start_frame = mic.render(r.stage.pose())
+        finally:
+            mic.noise_scale = scale
+        self._shown_error = None
+
+    def _shown_images(self) -> tuple[NDArray[np.uint8] | None, NDArray[np.float32] | None]:
+        """(live image, I - I*): the last grabbed, or the start frame before the first iteration;
+        I - I* is computed once per image and reference."""
+        r = self.runner
+        live = r.last_image if r.last_image is not None else self._start_frame
+        if live is None:
+            return None, None
+        c = self._shown_error
+        if c is None or c[0] is not live or c[1] is not r.desired_image:
+            error = r.error_image() if live is r.last_image else r.loop.photometric.compensated(live) - r.desired_image
+            c = (live, r.desired_image, None if error is None else np.asarray(error, np.float32))
+            self._shown_error = c
+        return live, c[2]
 
     def note(self, what: str, value) -> None:
         """A change made while the trial runs, in its saved records."""
@@ -119,6 +165,7 @@ class LabModel:
     def snapshot(self) -> LabSnapshot:
         r = self.runner
         self._version += 1
+        live, error = self._shown_images()
         return LabSnapshot(
             version=self._version,
             trial_id=self.trial_id,
@@ -140,9 +187,9 @@ class LabModel:
             light_version=self.lighting.version,
             records=tuple(r.records),
             record_times=tuple(self._record_times),
-            live_image=r.last_image,
+            live_image=live,
             desired_image=r.desired_image,
-            error_image=r.error_image(),
+            error_image=error,
             trajectory_camera=self._trail.update(r.trajectory, self.trial_id),
             loop_rate_hz=self.pace.rate(),
             z_sweep=self.sweep,
@@ -152,4 +199,7 @@ class LabModel:
             z_source=r.z_source,
             xy_source=r.xy_source,
             residual_ratio=r.residual_ratio,
+            final_error=self._final_error,
+            past_trials=self.past_trials.all(),
+            commands_applied=self.commands_applied,
         )

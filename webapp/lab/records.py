@@ -5,7 +5,9 @@ from __future__ import annotations
 import csv
 import io
 import time
+from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from core.records import TrialJournal
 from core.servo.config import TrialConfig
@@ -20,6 +22,38 @@ def records_csv(records: tuple[IterationRecord, ...] | list[IterationRecord]) ->
     w.writerow(IterationRecord.FIELDS)
     w.writerows(r.row() for r in records)
     return out.getvalue()
+
+
+@dataclass(frozen=True)
+class PastTrial:
+    """A finished or re-armed trial, kept in memory for download."""
+
+    trial_id: int
+    name: str
+    """File name of its CSV."""
+    records: tuple[IterationRecord, ...]
+    summary: dict
+    """:meth:`core.trial.ServoRunner.summary` when it ended (the pose error after the last move)."""
+
+
+def trial_name(trial_id: int, config: TrialConfig) -> str:
+    """A trial's CSV name: its number, scenario and method."""
+    return f"hvslab-trial{trial_id}-{config.scenario.name}-{config.method}.csv"
+
+
+class PastTrials:
+    """The last ``kept`` trials that ran at least one iteration, newest first (with or without a
+    records folder on disk, so ``--no-records`` still lets one download them)."""
+
+    def __init__(self, kept: int = 20):
+        self._trials: deque[PastTrial] = deque(maxlen=kept)
+
+    def keep(self, trial_id: int, config: TrialConfig, records: list[IterationRecord], summary: dict) -> None:
+        if records and all(t.trial_id != trial_id for t in self._trials):
+            self._trials.appendleft(PastTrial(trial_id, trial_name(trial_id, config), tuple(records), summary))
+
+    def all(self) -> tuple[PastTrial, ...]:
+        return tuple(self._trials)
 
 
 class TrialRecorder:

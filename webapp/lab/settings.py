@@ -37,6 +37,8 @@ class LabSettings:
     random_start: RandomStartBox = field(default_factory=RandomStartBox)
     seed: int = 0
     notices_kept: int = 50
+    trials_kept: int = 20
+    """Past trials kept in memory for download (the Records folder lists them)."""
     records_dir: str | None = None
     """Where every trial's records are saved as they run (:class:`core.records.TrialJournal`, one
     CSV and one JSON per trial); None keeps them in memory only (the CSV download still works)."""

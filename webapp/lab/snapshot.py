@@ -17,6 +17,7 @@ from core.servo.laws import Gains
 from core.servo.record import IterationRecord
 from core.trial import ServoRunner
 from webapp.lab.notices import Notice
+from webapp.lab.records import PastTrial
 
 
 @dataclass(frozen=True)
@@ -99,3 +100,11 @@ class LabSnapshot:
     """What drove x, y in the last iteration (:attr:`core.servo.ServoRunner.xy_source`)."""
     residual_ratio: float | None = None
     """The last e_I^2 over what the sensor noise explains (:attr:`core.servo.ServoRunner.residual_ratio`)."""
+    final_error: tuple[float, ...] | None = None
+    """Once the trial stopped: the true pose error after its last move (x, y, z µm, rx, ry, rz °),
+    as :meth:`core.trial.ServoRunner.summary` and ``hvslab trial --json`` give it. The last record
+    holds the error where that iteration grabbed its image, one move earlier."""
+    past_trials: tuple[PastTrial, ...] = ()
+    """The last trials that ran, newest first, for download."""
+    commands_applied: int = 0
+    """How many posted commands were applied when this snapshot was made (:meth:`LabState.post`)."""

@@ -37,6 +37,8 @@ class LabState:
         self.statics = self._model.statics
         self._last_publish = -math.inf
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._posted = 0
+        self._post_lock = threading.Lock()
         self._cond = threading.Condition()
         self._snapshot = self._model.snapshot()
         self._thread = threading.Thread(target=self._run, name="hvslab-servo", daemon=True)
@@ -65,9 +67,13 @@ class LabState:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def post(self, command: Command) -> None:
-        """Queue a command for the servo thread (never blocks)."""
-        self._commands.put(command)
+    def post(self, command: Command) -> int:
+        """Queue a command for the servo thread (never blocks); returns its ticket: the command
+        has been applied once a snapshot's ``commands_applied`` reaches it."""
+        with self._post_lock:
+            self._posted += 1
+            self._commands.put(command)
+            return self._posted
 
     def snapshot(self) -> LabSnapshot:
         with self._cond:
@@ -137,6 +143,8 @@ class LabState:
                 m.notices.post("Refused", str(exc), "warning")
             except Exception as exc:
                 m.notices.crash(type(cmd).__name__, exc)
+            finally:
+                m.commands_applied += 1
         stepped = False
         if m.running and time.monotonic() >= m.pace.next_due:
             try:

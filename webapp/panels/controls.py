@@ -1,13 +1,16 @@
 """The control panel's widgets: run buttons, the trial's settings, gains, target pose, lighting.
 
 Each class builds its folder's handles and binds them to lab commands through
-:class:`~webapp.panels.widgets.Widgets`; those the lab itself may change have a ``show``.
+:class:`~webapp.panels.widgets.Widgets`; its ``show`` makes them show the lab's actual state
+(after a refusal, a clamp, a light step, a gizmo drag; a reloaded page gets the same).
+Numbers are typed in boxes that apply once (:mod:`~webapp.panels.number_box`).
 Ranges are in display units (µm, °); the desired pose stays inside Table I of the paper.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from html import escape
 
 import numpy as np
 import viser
@@ -18,7 +21,7 @@ from core.studies.scenarios import SCENARIOS
 from core.units import POSE_UNITS
 from webapp.lab import commands as c
 from webapp.lab.snapshot import LabSnapshot
-from webapp.panels.widgets import Changes, NumberRange, Widgets
+from webapp.panels.widgets import NumberRange, Widgets
 
 POSE_RANGES = (
     NumberRange(-6000, 6000, 1),
@@ -60,35 +63,43 @@ class RunButtons:
             widgets.button(b, cmd)
 
 
+RANDOM = "random"
+"""The preset dropdown's entry for a random start (the scenario name the lab gives it)."""
+
+
+def _preset_command(name: str) -> c.Command:
+    return c.RandomStart() if name == RANDOM else c.ChoosePreset(name)
+
+
 class TrialControls:
     """Method, start preset, random start, sensor noise and the speed cap."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, snap: LabSnapshot):
-        self._widgets, self._shown = widgets, Changes()
+        self._widgets = widgets
         cfg = snap.config
         with gui.add_folder("Trial"):
             self.method = gui.add_dropdown(
                 "Method",
                 c.METHODS,
                 initial_value=cfg.method,
-                hint="Hybrid (eqs. 27-28) or the intensity-only law of [10]; re-arms the trial",
+                hint="The control law; changing it re-arms the trial",
             )
             widgets.choice(self.method, c.METHODS, c.SetMethod)
-            names = tuple(SCENARIOS)
+            names = (*SCENARIOS, RANDOM)
             self.preset = gui.add_dropdown(
                 "Start preset",
                 names,
                 initial_value=cfg.scenario.name if cfg.scenario.name in names else names[0],
-                hint="; ".join(f"{s.name}: {s.description}" for s in SCENARIOS.values()),
             )
-            widgets.choice(self.preset, names, c.ChoosePreset)
+            widgets.choice(self.preset, names, _preset_command)
+            self.preset_note = gui.add_markdown(self._describe(cfg.scenario.name))
             self.random_start = gui.add_button("Random start", icon=viser.Icon.DICE_5)
             widgets.button(self.random_start, c.RandomStart)
-            self.noise = widgets.slider(
+            self.noise = widgets.number(
                 gui, "Sensor noise", NOISE, snap.noise, c.SetNoise, hint="1 = the camera's data sheet, 0 = noiseless"
             )
             speed = snap.iterations_per_s
-            self.speed = widgets.slider(
+            self.speed = widgets.number(
                 gui,
                 "Speed cap (it/s)",
                 SPEED,
@@ -98,25 +109,42 @@ class TrialControls:
             self.as_fast = gui.add_checkbox("As fast as possible", speed is None)
             widgets.on_update(
                 self.as_fast,
-                lambda e: widgets.post(c.SetSpeed(None if bool(e.target.value) else float(self.speed.value))),
+                lambda e: widgets.post(
+                    c.SetSpeed(None if bool(e.target.value) else float(self.speed.value)), owner=self.as_fast
+                ),
             )
 
+    @staticmethod
+    def _describe(name: str) -> str:
+        s = SCENARIOS.get(name)
+        text = s.description if s is not None else "a start drawn at random around the target"
+        return f"<small>{escape(name)}: {escape(text)}</small>"
+
     def show(self, snap: LabSnapshot) -> None:
-        if self._shown.new("method", snap.config.method):
-            self._widgets.push(self.method, snap.config.method)
+        w, cfg = self._widgets, snap.config
+        w.follow(self.method, cfg.method, snap)
+        if cfg.scenario.name in self.preset.options:
+            w.follow(self.preset, cfg.scenario.name, snap)
+        note = self._describe(cfg.scenario.name)
+        if self.preset_note.content != note:
+            self.preset_note.content = note
+        self.noise.show(snap.noise, snap)
+        w.follow(self.as_fast, snap.iterations_per_s is None, snap)
+        if snap.iterations_per_s is not None:
+            self.speed.show(snap.iterations_per_s, snap)
 
 
 class GainControls:
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, snap: LabSnapshot):
         g = snap.gains
         with gui.add_folder("Gains"):
-            self.lam = widgets.slider(
+            self.lam = widgets.number(
                 gui, "λ", GAIN_RANGES["lam"], g.lam, lambda v: c.SetGains(lam=v), hint="gain of eq. 5 (1/s)"
             )
-            self.lam_z = widgets.slider(
+            self.lam_z = widgets.number(
                 gui, "λ_z", GAIN_RANGES["lam_z"], g.lam_z, lambda v: c.SetGains(lam_z=v), hint="gain of eq. 28 (1/s)"
             )
-            self.mu = widgets.slider(
+            self.mu = widgets.number(
                 gui,
                 "μ",
                 GAIN_RANGES["mu"],
@@ -125,50 +153,46 @@ class GainControls:
                 hint="Levenberg-Marquardt damping of eq. 5",
             )
 
+    def show(self, snap: LabSnapshot) -> None:
+        g = snap.gains
+        for box, value in ((self.lam, g.lam), (self.lam_z, g.lam_z), (self.mu, g.mu)):
+            box.show(value, snap)
+
 
 def _set_desired_axis(i: int) -> Callable[[float], c.Command]:
-    """The command a slider of desired-pose axis ``i`` (µm or °) posts."""
+    """The command a box of desired-pose axis ``i`` (µm or °) posts."""
     return lambda v: c.SetDesiredAxis(i, float(v * POSE_UNITS[i]))
 
 
 class TargetControls:
-    """The desired pose, one slider per axis; they follow the lab after a clamp or a gizmo drag."""
+    """The desired pose, one box per axis; they show the lab's target (after a clamp, a gizmo drag)."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, snap: LabSnapshot):
-        self._widgets, self._shown = widgets, Changes()
         with gui.add_folder("Target pose (desired)"):
             shown = np.asarray(snap.desired_pose) / POSE_UNITS
             self.desired = [
-                widgets.slider(
-                    gui,
-                    axis_label(i),
-                    POSE_RANGES[i],
-                    float(shown[i]),
-                    _set_desired_axis(i),
-                )
+                widgets.number(gui, axis_label(i), POSE_RANGES[i], float(shown[i]), _set_desired_axis(i))
                 for i in range(6)
             ]
 
     def show(self, snap: LabSnapshot) -> None:
-        if self._shown.new("desired_version", snap.desired_version) and snap.desired_origin != "slider":
-            for h, v in zip(self.desired, np.asarray(snap.desired_pose) / POSE_UNITS):
-                self._widgets.push(h, float(v))
+        for box, v in zip(self.desired, np.asarray(snap.desired_pose) / POSE_UNITS):
+            box.show(float(v), snap)
 
 
 class LightingControls:
     """The light level, light steps now or at an iteration, and light compensation."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, snap: LabSnapshot):
-        self._widgets, self._shown = widgets, Changes()
+        self._widgets = widgets
         with gui.add_folder("Lighting"):
-            self.light = widgets.slider(gui, "Light level", LIGHT, snap.light_level, c.SetLight)
-            self.step_level = widgets.slider(gui, "Step to level", LIGHT, 1.5, lambda v: None)
+            self.light = widgets.number(gui, "Light level", LIGHT, snap.light_level, c.SetLight)
+            self.step_level = widgets.number(gui, "Step to level", LIGHT, 1.5, lambda v: None)
             self.light_step_now = gui.add_button("Light step now", icon=viser.Icon.BULB)
             widgets.button(self.light_step_now, lambda: c.LightStepNow(float(self.step_level.value)))
-            self.step_iteration = gui.add_number(
-                "Step at iteration", 8, min=int(STEP_ITERATION.lo), max=int(STEP_ITERATION.hi), step=1
+            self.step_iteration = widgets.number(
+                gui, "Step at iteration", STEP_ITERATION, 8, lambda v: None, integer=True
             )
-            widgets.watch_number(self.step_iteration, STEP_ITERATION, lambda v: None)
             self.schedule_step = gui.add_button("Schedule step", icon=viser.Icon.CLOCK)
             widgets.button(
                 self.schedule_step,
@@ -185,7 +209,5 @@ class LightingControls:
             widgets.toggle(self.compensation, c.SetLightCompensation)
 
     def show(self, snap: LabSnapshot) -> None:
-        if self._shown.new("light_version", snap.light_version):
-            self._widgets.push(self.light, float(snap.light_level))
-        if self._shown.new("compensation", snap.config.light_compensation):
-            self._widgets.push(self.compensation, snap.config.light_compensation)
+        self.light.show(float(snap.light_level), snap)
+        self._widgets.follow(self.compensation, snap.config.light_compensation, snap)

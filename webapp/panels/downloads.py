@@ -1,14 +1,20 @@
-"""The Records folder: the trial's records as CSV, the three images as PNG, and where the server
-saves every trial."""
+"""The Records folder: the trial's records as CSV, the three images as PNG, the last trials
+(kept in memory, listed by name) and where the server saves every trial."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import viser
 
-from webapp.lab.records import records_csv
+from webapp.lab.records import records_csv, trial_name
+from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
+from webapp.panels.config_file import ConfigFile
 from webapp.panels.images import images_png
 from webapp.panels.widgets import Widgets
+
+NONE_YET = "none yet"
 
 
 class Downloads:
@@ -19,12 +25,19 @@ class Downloads:
             widgets.on_click(self.download_csv, self._send_csv, in_order=False)
             self.save_images = gui.add_button("Save images (PNG)", icon=viser.Icon.PHOTO_DOWN)
             widgets.on_click(self.save_images, self._send_png, in_order=False)
+            self.past_trial = gui.add_dropdown(
+                "Past trials", (NONE_YET,), hint=f"The last {lab.settings.trials_kept} trials, newest first"
+            )
+            self.download_past = gui.add_button("Download past trial", icon=viser.Icon.DOWNLOAD, disabled=True)
+            widgets.on_click(self.download_past, self._send_past, in_order=False)
+            self.config_file = ConfigFile(gui, widgets, lab, self._send)
             folder = lab.settings.records_dir
             self.records_note = gui.add_markdown(
                 f"Every trial is also saved as it runs, in `{folder}` on the server (one CSV and one JSON per trial)."
                 if folder is not None
-                else "This lab keeps its trials in memory only: download them here "
-                "(`hvslab serve` saves them as they run unless started with `--no-records`)."
+                else "This lab keeps its trials in memory only: download them here, the last "
+                f"{lab.settings.trials_kept} under Past trials (`hvslab serve` saves them as they run "
+                "unless started with `--no-records`)."
             )
 
     def _send(self, event, name: str, data: bytes) -> None:
@@ -34,8 +47,23 @@ class Downloads:
 
     def _send_csv(self, event) -> None:
         snap = self._lab.snapshot()
-        name = f"hvslab-trial{snap.trial_id}-{snap.config.scenario.name}-{snap.config.method}.csv"
-        self._send(event, name, records_csv(snap.records).encode())
+        self._send(event, trial_name(snap.trial_id, snap.config), records_csv(snap.records).encode())
+
+    def _send_past(self, event) -> None:
+        chosen = self.past_trial.value
+        for t in self._lab.snapshot().past_trials:
+            if t.name == chosen:
+                self._send(event, t.name, records_csv(t.records).encode())
+                return
+
+    def show(self, snap: LabSnapshot) -> None:
+        past: Any = self.past_trial  # viser types its value as read-only; assigning it is its public API
+        names = tuple(t.name for t in snap.past_trials) or (NONE_YET,)
+        if tuple(past.options) != names:
+            keep = past.value
+            past.options = names
+            past.value = keep if keep in names else names[0]
+            self.download_past.disabled = names == (NONE_YET,)
 
     def _send_png(self, event) -> None:
         snap = self._lab.snapshot()

@@ -91,6 +91,7 @@ class ImagesPanel:
         self._legend = error_legend(w, self._error_scale)
         self._live: NDArray | None = None
         self._desired: NDArray | None = None
+        self._error: NDArray | None = None
         self.live_view = gui.add_image(
             self._view(blank if snap.live_image is None else grey_rgb(snap.live_image)),
             label="Microscope image I",
@@ -101,20 +102,24 @@ class ImagesPanel:
             self._view(grey_rgb(snap.desired_image)), label="Desired image I*", format="jpeg", jpeg_quality=q
         )
         self.error_view = gui.add_image(
-            self._view(np.vstack([blank, self._legend])),
+            self._view(
+                np.vstack([blank if snap.error_image is None else self._error_rgb(snap.error_image), self._legend])
+            ),
             format="jpeg",
             jpeg_quality=q,
             label=f"Error I − I* (±{self._error_scale:g} grey; light-compensated unless that is off)",
         )
 
+    def _error_rgb(self, error: NDArray[np.float32]) -> NDArray[np.uint8]:
+        return error_rgb(error, self._error_scale)
+
     def show(self, snap: LabSnapshot) -> None:
         if snap.live_image is not None and snap.live_image is not self._live:
             self._live = snap.live_image
             self.live_view.image = self._view(grey_rgb(snap.live_image))
-            if snap.error_image is not None:
-                self.error_view.image = self._view(
-                    np.vstack([error_rgb(snap.error_image, self._error_scale), self._legend])
-                )
+        if snap.error_image is not None and snap.error_image is not self._error:
+            self._error = snap.error_image
+            self.error_view.image = self._view(np.vstack([self._error_rgb(snap.error_image), self._legend]))
         if snap.desired_image is not self._desired:
             self._desired = snap.desired_image
             self.desired_view.image = self._view(grey_rgb(snap.desired_image))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 class PanelLayout:
     control_width_px: int = 300
     images_width_px: int = 300
-    plots_width_px: int = 340
+    plots_width_px: int = 380
     jpeg_quality: int = 75
     image_scale: float = 1.0
     """Size of the images sent to the browsers relative to the camera's (downloads stay full size)."""
@@ -19,4 +19,5 @@ class PanelLayout:
     """Plot refresh rate: each refresh redraws five uPlot charts in every browser."""
     plot_window: int = 400
     """Iterations shown by the rolling plots."""
-    plot_height_px: int = 125
+    plot_height_px: int = 230
+    """Height of each plot; two share a tab."""

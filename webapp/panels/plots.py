@@ -1,5 +1,5 @@
-"""The uPlot charts: stage velocities and pose error (Fig. 4a, b), |error| on a log axis, e_I and
-e_G (Fig. 4c), the light level, and G against z (Fig. 3) with a marker at the current z."""
+"""The uPlot charts, two per tab: stage velocities and pose error (Fig. 4a, b); |error| on a log
+axis and e_I, e_G (Fig. 4c); the light level and G against z (Fig. 3) with a marker at the current z."""
 
 from __future__ import annotations
 
@@ -38,12 +38,19 @@ def _six_series(unit_t: str, unit_r: str, names: tuple[str, ...]) -> tuple[uplot
     return tuple(out)
 
 
+_TICK_SPACE = 36
+"""Least pixels between two tick labels on a y axis (uPlot's default crowds the log axes)."""
+
+
+def _y_axis(scale: str, label: str, right: bool = False, size: int = 62) -> uplot.Axis:
+    axis: uplot.Axis = {"scale": scale, "label": label, "size": size, "space": _TICK_SPACE}
+    if right:
+        axis.update({"side": 1, "grid": {"show": False}})
+    return axis
+
+
 def _two_axes(label_t: str, label_r: str) -> tuple[uplot.Axis, ...]:
-    return (
-        {"label": "iteration"},
-        {"scale": "t", "label": label_t, "size": 55},
-        {"scale": "r", "label": label_r, "side": 1, "grid": {"show": False}, "size": 45},
-    )
+    return ({"label": "iteration", "space": 50}, _y_axis("t", label_t), _y_axis("r", label_r, right=True, size=56))
 
 
 def _empty(n: int) -> tuple[NDArray[np.float64], ...]:
@@ -73,84 +80,86 @@ def _pose_plot(
     )
 
 
-class PlotsPanel:
-    """The rolling plots of the last ``plot_window`` iterations, and the G-vs-z curve."""
+_COLOUR_KEY = (
+    "<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
+    "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), dashed: rotation about it (right axis)"
+)
 
-    def __init__(self, gui: viser.GuiApi, layout: PanelLayout):
+
+class PlotsPanel:
+    """The rolling plots of the last ``plot_window`` iterations, and the G-vs-z curve, two per tab."""
+
+    def __init__(self, gui: viser.GuiApi, panel: viser.PanelHandle, layout: PanelLayout):
         self._window = layout.plot_window
         h = layout.plot_height_px
         auto: uplot.Scale = {"auto": True}
-        gui.add_markdown(
-            "<span style='color:#d62728'>■</span> x  <span style='color:#2ca02c'>■</span> y  "
-            "<span style='color:#1f77b4'>■</span> z — solid: translation (left axis), "
-            "dashed: rotation about it (right axis)"
-        )
-        self.velocity_plot = _pose_plot(
-            gui,
-            "Stage velocities (Fig. 4a)",
-            ("vx", "vy", "vz", "wx", "wy", "wz"),
-            ("µm/s", "°/s"),
-            ("µm/s", "°/s"),
-            auto,
-            h,
-        )
-        self.error_plot = _pose_plot(
-            gui, "Pose error (Fig. 4b)", ("x", "y", "z", "rx", "ry", "rz"), ("µm", "°"), ("µm", "°"), auto, h
-        )
-        self.log_error_plot = _pose_plot(
-            gui,
-            "|Pose error|, log: the convergence",
-            ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|"),
-            ("µm", "°"),
-            ("|µm|", "|°|"),
-            _LOG,
-            h,
-        )
-        self.feature_plot = gui.add_uplot(
-            _empty(3),
-            (
-                {"label": "iteration"},
-                {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
-                {"label": "e_G/px (grey²/px²)", "stroke": "#ff7f0e", "width": 1.5, "scale": "eG"},
-            ),
-            title="e_I and e_G per pixel (Fig. 4c, log)",
-            scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
-            axes=(
-                {"label": "iteration"},
-                {"scale": "eI", "label": "e_I/px", "size": 55},
-                {"scale": "eG", "label": "e_G/px", "side": 1, "grid": {"show": False}, "size": 50},
-            ),
-            legend={"live": False},
-            height=h,
-        )
-        self.light_plot = gui.add_uplot(
-            _empty(2),
-            ({"label": "iteration"}, {"label": "light level", "stroke": "#bcbd22", "width": 2}),
-            title="Light level",
-            scales=_X_LINEAR,
-            axes=({"label": "iteration"}, {"size": 45}),
-            legend=_QUIET,
-            height=max(90, h - 25),
-        )
-        self.sweep_plot = gui.add_uplot(
-            _empty(3),
-            (
-                {"label": "stage z (µm)"},
-                {"label": "G/px at z", "stroke": "#17becf", "width": 1.5},
-                {
-                    "label": "G/px now",
-                    "stroke": "#d62728",
-                    "width": 0,
-                    "auto": False,
-                    "points": {"show": True, "size": 10, "space": 0, "fill": "#d62728"},
-                },
-            ),
-            title="G vs z (Fig. 3), marker at the current z",
-            scales={**_X_LINEAR, "y": _LOG},
-            axes=({"label": "stage z (µm)"}, {"label": "G/px", "size": 50}),
-            legend={"live": False},
-            height=h,
-        )
+        with panel.add_tab("Motion", viser.Icon.CHART_LINE):
+            gui.add_markdown(_COLOUR_KEY)
+            self.velocity_plot = _pose_plot(
+                gui,
+                "Stage velocities (Fig. 4a)",
+                ("vx", "vy", "vz", "wx", "wy", "wz"),
+                ("µm/s", "°/s"),
+                ("µm/s", "°/s"),
+                auto,
+                h,
+            )
+            self.error_plot = _pose_plot(
+                gui, "Pose error (Fig. 4b)", ("x", "y", "z", "rx", "ry", "rz"), ("µm", "°"), ("µm", "°"), auto, h
+            )
+        with panel.add_tab("Convergence", viser.Icon.CHART_DOTS):
+            gui.add_markdown(_COLOUR_KEY)
+            self.log_error_plot = _pose_plot(
+                gui,
+                "|Pose error|, log: the convergence",
+                ("|x|", "|y|", "|z|", "|rx|", "|ry|", "|rz|"),
+                ("µm", "°"),
+                ("|µm|", "|°|"),
+                _LOG,
+                h,
+            )
+            self.feature_plot = gui.add_uplot(
+                _empty(3),
+                (
+                    {"label": "iteration"},
+                    {"label": "e_I/px (grey²)", "stroke": "#9467bd", "width": 1.5, "scale": "eI"},
+                    {"label": "e_G/px (grey²/px²)", "stroke": "#ff7f0e", "width": 1.5, "scale": "eG"},
+                ),
+                title="e_I and e_G per pixel (Fig. 4c, log)",
+                scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
+                axes=({"label": "iteration", "space": 50}, _y_axis("eI", "e_I/px"), _y_axis("eG", "e_G/px", True)),
+                legend={"live": False},
+                height=h,
+            )
+        with panel.add_tab("Light, focus", viser.Icon.BULB):
+            self.light_plot = gui.add_uplot(
+                _empty(2),
+                ({"label": "iteration"}, {"label": "light level", "stroke": "#bcbd22", "width": 2}),
+                title="Light level",
+                scales=_X_LINEAR,
+                axes=({"label": "iteration", "space": 50}, _y_axis("y", "light", size=50)),
+                legend=_QUIET,
+                height=h,
+            )
+            self.sweep_plot = gui.add_uplot(
+                _empty(3),
+                (
+                    {"label": "stage z (µm)"},
+                    {"label": "G/px at z", "stroke": "#17becf", "width": 1.5},
+                    {
+                        "label": "G/px now",
+                        "stroke": "#d62728",
+                        "width": 0,
+                        "auto": False,
+                        "points": {"show": True, "size": 10, "space": 0, "fill": "#d62728"},
+                    },
+                ),
+                title="G vs z (Fig. 3), marker at the current z",
+                scales={**_X_LINEAR, "y": _LOG},
+                axes=({"label": "stage z (µm)", "space": 50}, _y_axis("y", "G/px")),
+                legend={"live": False},
+                height=h,
+            )
 
     def show(self, snap: LabSnapshot) -> None:
         recs = snap.records[-self._window :]

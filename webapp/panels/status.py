@@ -21,8 +21,12 @@ def _state(snap: LabSnapshot) -> str:
 
 def _progress(snap: LabSnapshot) -> str:
     if snap.done:
-        verdict = "<b>converged</b>" if snap.converged else "<b style='color:#c92a2a'>not converged</b>"
-        return f"{verdict}: {escape(snap.stop_reason or '')}"
+        verdict = "converged" if snap.converged else "not converged"
+        shown = f"<b>{verdict}</b>" if snap.converged else f"<b style='color:#c92a2a'>{verdict}</b>"
+        reason = snap.stop_reason or ""
+        if reason.startswith(f"{verdict}: "):  # the core's reason names the verdict already
+            reason = reason[len(verdict) + 2 :]
+        return f"{shown}: {escape(reason)}" if reason else shown
     if snap.refining_since is not None:
         return (
             f"refining since iteration {snap.refining_since}: the stop rule holds, averaging the noise at a lower gain"
@@ -30,12 +34,22 @@ def _progress(snap: LabSnapshot) -> str:
     return "not converged yet"
 
 
+def _pose_error(e, label: str, digits: int) -> str:
+    t, r = digits, digits + 1
+    return (
+        f"{label} x {e[0]:.{t}f} y {e[1]:.{t}f} z {e[2]:.{t}f} µm · rx {e[3]:.{r}f} ry {e[4]:.{r}f} rz {e[5]:.{r}f} °"
+    )
+
+
 def _last_iteration(snap: LabSnapshot) -> list[str]:
     r = snap.records[-1]
-    e = r.error_um_deg
     residual = "" if snap.residual_ratio is None else f" ({snap.residual_ratio:.2f}× the noise)"
+    if snap.final_error is not None:  # what the trial achieved: the pose after its last move
+        error = _pose_error(snap.final_error, "final error", 3)
+    else:
+        error = _pose_error(r.error_um_deg, "error", 2)
     return [
-        f"error x {e[0]:.2f} y {e[1]:.2f} z {e[2]:.2f} µm · rx {e[3]:.3f} ry {e[4]:.3f} rz {e[5]:.3f} °",
+        error,
         f"e_I/px {r.eI_per_pixel:.4g}{residual} · e_G/px {r.eG_per_pixel:.3g} · σ {r.sigma_px:.2f} px"
         f" · z from {escape(snap.z_source)}"
         + (" · x, y from coarse registration" if snap.xy_source == "coarse registration" else ""),

@@ -1,4 +1,5 @@
-"""Widget plumbing shared by the panels: checked values, guarded callbacks, echo-free writes.
+"""Widget plumbing shared by the panels: typed numbers, checked choices, guarded callbacks,
+echo-free writes, and widgets that show the lab's state once their own change was applied.
 
 Widgets the lab itself changes (the target pose after a clamp or a gizmo drag, the light level
 after a step) are written back with an *echo* mark so their own callbacks ignore the write.
@@ -6,7 +7,6 @@ after a step) are written back with an *echo* mark so their own callbacks ignore
 
 from __future__ import annotations
 
-import math
 import sys
 import traceback
 from collections.abc import Callable
@@ -16,8 +16,10 @@ from typing import Any
 import viser
 
 from webapp.lab.commands import Command
+from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
 from webapp.panels import notifications
+from webapp.panels.number_box import NumberBox, number_text
 
 _MISSING = object()
 
@@ -27,21 +29,6 @@ class NumberRange:
     lo: float
     hi: float
     step: float
-
-
-def checked_number(value: Any, lo: float, hi: float) -> tuple[float | None, str]:
-    """(value to use, problem): None if not a finite number, clamped into [lo, hi] otherwise."""
-    try:
-        x = float(value)
-    except (TypeError, ValueError, OverflowError):
-        return None, f"{value!r} is not a number"
-    if not math.isfinite(x):
-        return None, f"{value!r} is not a finite number"
-    if x < lo:
-        return float(lo), f"{x:g} is below the minimum {lo:g}"
-    if x > hi:
-        return float(hi), f"{x:g} is above the maximum {hi:g}"
-    return x, ""
 
 
 class Changes:
@@ -59,8 +46,8 @@ class Changes:
 
 
 class Widgets:
-    """Binds widgets to lab commands: every value is checked (refused or clamped, with a
-    notification) before its command is posted, no callback raises into viser, and the
+    """Binds widgets to lab commands: every value is checked (refused, with a notification)
+    before its command is posted, no callback raises into viser, and the
     server's own writes (:meth:`push`) are not taken for a user's change."""
 
     def __init__(self, server: viser.ViserServer, lab: LabState):
@@ -68,17 +55,31 @@ class Widgets:
         self._lab = lab
         self._echo: dict[int, Any] = {}
         self._last_good: dict[int, Any] = {}
+        self._tickets: dict[int, int] = {}
+        self._boxes: list[NumberBox] = []
 
-    def post(self, command: Command | None) -> None:
-        """Send ``command`` to the lab (None: nothing to send)."""
+    def post(self, command: Command | None, owner: object = None) -> None:
+        """Send ``command`` to the lab (None: nothing to send); ``owner`` is the widget that asked."""
         if command is not None:
-            self._lab.post(command)
+            ticket = self._lab.post(command)
+            if owner is not None:
+                self._tickets[id(owner)] = ticket
+
+    def settled(self, owner: object, snap: LabSnapshot) -> bool:
+        """True once ``snap`` shows the lab after the last command ``owner`` posted."""
+        return snap.commands_applied >= self._tickets.get(id(owner), 0)
+
+    def follow(self, h, value: Any, snap: LabSnapshot) -> None:
+        """Show the lab's ``value`` in a dropdown or checkbox, unless a change made there is still
+        on its way to the lab (a refused one is then undone here)."""
+        if self.settled(h, snap) and h.value != value:
+            self.push(h, value)
 
     def button(self, h: viser.GuiButtonHandle, command: Callable[[], Command]) -> None:
         """Post ``command()`` on each click."""
         self.on_click(h, lambda _e: self.post(command()))
 
-    def slider(
+    def number(
         self,
         gui: viser.GuiApi,
         label: str,
@@ -86,47 +87,19 @@ class Widgets:
         initial: float,
         command: Callable[[float], Command | None],
         hint: str | None = None,
-    ) -> viser.GuiSliderHandle:
+        integer: bool = False,
+    ) -> NumberBox:
+        """A box for a typed number in ``rng`` (:class:`~webapp.panels.number_box.NumberBox`)."""
         initial = float(min(max(initial, rng.lo), rng.hi))
-        h = gui.add_slider(label, min=rng.lo, max=rng.hi, step=rng.step, initial_value=initial, hint=hint)
-        self.watch_number(h, rng, command)
-        return h
+        h = gui.add_text(label, number_text(initial), hint=hint)
+        box = NumberBox(self, h, rng, initial, command, integer)
+        self._boxes.append(box)
+        return box
 
-    def watch_number(self, h, rng: NumberRange, command: Callable[[float], Command | None]) -> None:
-        """Check every value of a numeric widget; post ``command(value)`` for accepted ones."""
-        self._last_good[id(h)] = h.value
-
-        def changed(event) -> None:
-            value = event.target.value
-            if self._is_echo(event.target, value):
-                return
-            good = self._accepted_number(event, value, rng)
-            if good is not None:
-                self.post(command(good))
-
-        self.on_update(h, changed)
-
-    def _accepted_number(self, event, value: Any, rng: NumberRange) -> float | None:
-        """``value`` clamped into ``rng`` (None: refused, and the widget shows its last good value again)."""
-        target = event.target
-        label = target.label
-        good, problem = checked_number(value, rng.lo, rng.hi)
-        if good is None:
-            previous = self._last_good[id(target)]
-            notifications.notify(
-                self.server, event.client, f"{label}: refused", f"{problem}; kept {previous:g}", "warning"
-            )
-            self.push(target, previous)
-            return None
-        if isinstance(target.value, int):
-            good = float(round(good))
-        if problem:
-            notifications.notify(
-                self.server, event.client, f"{label}: clamped", f"{problem}; using {good:g}", "warning"
-            )
-            self.push(target, type(target.value)(good))
-        self._last_good[id(target)] = type(target.value)(good)
-        return good
+    def flush(self) -> None:
+        """Apply every box's typed text now (on viser's event loop), as a pause in typing would."""
+        for box in self._boxes:
+            box.commit()
 
     def choice(self, h, options: tuple[str, ...], command: Callable[[str], Command]) -> None:
         """Post ``command(value)`` for a dropdown's values that are among ``options``; refuse others."""
@@ -135,7 +108,7 @@ class Widgets:
 
         def changed(event) -> None:
             value = event.target.value
-            if self._is_echo(event.target, value):
+            if self.is_echo(event.target, value):
                 return
             if value not in options:
                 notifications.notify(
@@ -148,7 +121,7 @@ class Widgets:
                 self.push(event.target, self._last_good[id(event.target)])
                 return
             self._last_good[id(event.target)] = value
-            self.post(command(value))
+            self.post(command(value), owner=event.target)
 
         self.on_update(h, changed)
 
@@ -157,16 +130,16 @@ class Widgets:
 
         def changed(event) -> None:
             value = event.target.value
-            if not self._is_echo(event.target, value):
-                self.post(command(bool(value)))
+            if not self.is_echo(event.target, value):
+                self.post(command(bool(value)), owner=event.target)
 
         self.on_update(h, changed)
 
     def on_update(self, h, fn: Callable[[Any], None]) -> None:
-        h.on_update(self._guard(fn))
+        h.on_update(self.guard(fn))
 
     def on_click(self, h, fn: Callable[[Any], None], in_order: bool = True) -> None:
-        h.on_click(self._guard(fn, in_order))
+        h.on_click(self.guard(fn, in_order))
 
     def push(self, h, value: Any) -> None:
         """Set a widget from the server side without its callback acting on it."""
@@ -176,10 +149,10 @@ class Widgets:
         self._last_good[id(h)] = value
         h.value = value
 
-    def _is_echo(self, h, value: Any) -> bool:
+    def is_echo(self, h, value: Any) -> bool:
         return self._echo.pop(id(h), _MISSING) == value
 
-    def _guard(self, fn: Callable[[Any], None], in_order: bool = True):
+    def guard(self, fn: Callable[[Any], None], in_order: bool = True):
         """Run ``fn(event)``; any error becomes a notification, never a traceback in the browser."""
 
         def run(event) -> None:

@@ -54,7 +54,7 @@ class LabPanels:
         """True while a throttled refresh (the plots) still has to be shown."""
         snap = lab.snapshot()
         gui = server.gui
-        widgets = Widgets(server, lab)
+        widgets = self.widgets = Widgets(server, lab)
         gui.set_panel_label("hvslab · hybrid defocus visual servoing")
         gui.main_panel.dock_left()
         gui.main_panel.set_width(layout.control_width_px)
@@ -62,17 +62,16 @@ class LabPanels:
         run = RunButtons(gui, widgets)
         trial, gains = TrialControls(gui, widgets, snap), GainControls(gui, widgets, snap)
         target, lighting = TargetControls(gui, widgets, snap), LightingControls(gui, widgets, snap)
-        self._followers = (trial, target, lighting)
-        """The controls the lab itself may change."""
         downloads = Downloads(gui, widgets, lab, layout.error_scale_grey)
+        self._followers = (trial, gains, target, lighting, downloads)
+        """The panels that show the lab's state in their widgets."""
         self.images_panel = gui.add_panel()
         with self.images_panel.add_tab("Microscope", viser.Icon.MICROSCOPE):
             self._images = ImagesPanel(gui, snap, layout)
         self.images_panel.dock_right()
         self.images_panel.set_width(layout.images_width_px)
         self.plots_panel = gui.add_panel()
-        with self.plots_panel.add_tab("Plots", viser.Icon.CHART_LINE):
-            self._plots = PlotsPanel(gui, layout)
+        self._plots = PlotsPanel(gui, self.plots_panel, layout)
         self.plots_panel.dock_right()
         self.plots_panel.set_width(layout.plots_width_px)
         self._notices = NoticeRelay(server)

@@ -23,6 +23,7 @@ def test_layout_exists(app):
     assert [(h.min, h.max) for h in p.desired] == [(r.lo, r.hi) for r in POSE_RANGES]
     assert (p.light.min, p.light.max) == LIGHT_RANGE
     assert p.live_view.image.shape == (494, 659, 3)
+    assert p.live_view.image.mean() > 20  # the frame at the start pose, not a black placeholder
 
 
 def test_two_panels_cannot_name_a_widget_alike():
