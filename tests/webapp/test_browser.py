@@ -115,10 +115,11 @@ def wait_shown_iteration(page: Page, predicate, timeout: float = 30.0) -> int:
         time.sleep(0.1)
 
 
-def slider(page: Page, label: str):
-    """viser renders <label for=UUID> and the slider root with id=UUID (see DEVELOPERS.md)."""
-    uuid = page.locator("label", has_text=label).first.get_attribute("for")
-    return page.locator(f"[id='{uuid}']").get_by_role("slider")
+def box(page: Page, label: str):
+    """The visible input beside a label: viser renders <label> in a Text in a Box, and the input
+    in the same Flex (see DEVELOPERS.md)."""
+    label_el = page.locator("label").filter(has_text=re.compile(f"^{re.escape(label)}$")).first
+    return label_el.locator("xpath=../../..").locator("input:not([type=hidden])").first
 
 
 def click(page: Page, name: str) -> None:
@@ -146,15 +147,19 @@ FRAME_COUNTER = """(label) => {
 def test_page_shows_the_canvas_and_the_panels(page):
     canvas = page.locator("canvas").first
     canvas.wait_for(timeout=10_000)
-    box = canvas.bounding_box()
-    assert box and box["width"] > 200 and box["height"] > 200
+    bbox = canvas.bounding_box()
+    assert bbox and bbox["width"] > 200 and bbox["height"] > 200
     for text in ("Microscope image I", "Desired image I*", "Trial", "Gains", "Target pose (desired)", "Lighting",
                  "Records"):
         page.get_by_text(text, exact=True).first.wait_for(timeout=10_000)
     page.get_by_text(re.compile(r"^Error I − I\*")).first.wait_for(timeout=10_000)
-    for title in ("Stage velocities (Fig. 4a)", "Pose error (Fig. 4b)", "e_I and e_G per pixel (Fig. 4c, log)",
-                  "Light level", "G vs z (Fig. 3), marker at the current z"):
-        page.locator(".u-title", has_text=title).first.wait_for(state="attached", timeout=10_000)
+    for tab, titles in (("Motion", ("Stage velocities (Fig. 4a)", "Pose error (Fig. 4b)")),
+                        ("Convergence", ("e_I and e_G per pixel (Fig. 4c, log)",)),
+                        ("Light, focus", ("Light level", "G vs z (Fig. 3), marker at the current z"))):
+        page.get_by_role("tab", name=tab).click()
+        for title in titles:
+            page.locator(".u-title", has_text=title).first.wait_for(state="attached", timeout=10_000)
+    page.get_by_role("tab", name="Motion").click()
     for name in ("Start", "Pause", "Step", "Reset", "Light step now", "Download CSV", "Save images (PNG)"):
         assert page.get_by_role("button", name=name, exact=True).is_visible()
 
@@ -176,19 +181,15 @@ def test_start_advances_the_iteration_and_the_image_changes(lab_app, page):
     click(page, "Pause")
 
 
-def test_light_slider_sets_the_lab_light_level(lab_app, page):
+def test_light_box_sets_the_lab_light_level(lab_app, page):
     _, app = lab_app
-    light = slider(page, "Light level")
-    before = float(light.get_attribute("aria-valuenow"))
-    light.focus()
-    for _ in range(3):
-        light.press("ArrowRight")
+    light = box(page, "Light level")
+    before = float(light.input_value())
     target = round(before + 0.03, 2)
+    light.fill(f"{target:g}")
     s = app.lab.wait_for(lambda s: abs(s.light_level - target) < 1e-9, 10)
     assert s.config.light_level == pytest.approx(target)
-    light.focus()
-    for _ in range(3):
-        light.press("ArrowLeft")
+    light.fill(f"{before:g}")
     app.lab.wait_for(lambda s: abs(s.light_level - before) < 1e-9, 10)
 
 
@@ -313,19 +314,19 @@ POSE_LABELS = ("x (µm)", "y (µm)", "z (µm)", "rx (°)", "ry (°)", "rz (°)")
 
 def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
     """A real mouse drag on the target gizmo (no Python call into its callbacks): the lab takes
-    the new target, keeps it servoable (clamped with a notice if need be) and the sliders follow."""
+    the new target, keeps it servoable (clamped with a notice if need be) and the pose boxes follow."""
     server, app = lab_app
     re_arm(page, app)
     app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))
     before = app.lab.sync().desired_pose
     cam = next(iter(server.get_clients().values())).camera  # viser: OpenCV frame, wxyz camera-to-world
     R, t = _rotation(cam.wxyz), np.asarray(cam.position)
-    box = page.locator("canvas").first.bounding_box()
-    f = (box["height"] / 2) / math.tan(cam.fov / 2)
+    view = page.locator("canvas").first.bounding_box()
+    f = (view["height"] / 2) / math.tan(cam.fov / 2)
 
     def screen(p):
         c = R.T @ (np.asarray(p) - t)
-        return box["x"] + box["width"] / 2 + f * c[0] / c[2], box["y"] + box["height"] / 2 + f * c[1] / c[2]
+        return view["x"] + view["width"] / 2 + f * c[0] / c[2], view["y"] + view["height"] / 2 + f * c[1] / c[2]
 
     g = app.scene.gizmo
     Rg, pg, s = _rotation(g.wxyz), np.asarray(g.position), app.scene.style.gizmo_scale_m
@@ -349,10 +350,10 @@ def test_dragging_the_gizmo_with_the_mouse_moves_the_target(lab_app, page):
         want = np.asarray(s_after.desired_pose) / POSE_UNITS
         deadline = time.monotonic() + 10
         while True:
-            shown = [float(slider(page, label).get_attribute("aria-valuenow")) for label in POSE_LABELS]
+            shown = [float(box(page, label).input_value()) for label in POSE_LABELS]
             if np.allclose(shown, want, atol=0.02):
                 break
-            assert time.monotonic() < deadline, f"the sliders show {shown}, the target is {want}"
+            assert time.monotonic() < deadline, f"the pose boxes show {shown}, the target is {want}"
             time.sleep(0.2)
     finally:
         app.lab.post(SetDesiredPose((0.0,) * 6, origin="test"))

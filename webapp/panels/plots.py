@@ -42,15 +42,24 @@ _TICK_SPACE = 36
 """Least pixels between two tick labels on a y axis (uPlot's default crowds the log axes)."""
 
 
-def _y_axis(scale: str, label: str, right: bool = False, size: int = 62) -> uplot.Axis:
+def _y_axis(scale: str, label: str, right: bool = False, size: int = 62, log: bool = False) -> uplot.Axis:
+    """A y axis whose tick labels keep apart; on a log axis without uPlot's tick per minor
+    decade step (eight of them per decade drew a dark bar beside the labels)."""
     axis: uplot.Axis = {"scale": scale, "label": label, "size": size, "space": _TICK_SPACE}
+    if log:
+        axis["ticks"] = {"show": False}
+        axis["grid"] = {"stroke": "#eeeeee"}
     if right:
         axis.update({"side": 1, "grid": {"show": False}})
     return axis
 
 
-def _two_axes(label_t: str, label_r: str) -> tuple[uplot.Axis, ...]:
-    return ({"label": "iteration", "space": 50}, _y_axis("t", label_t), _y_axis("r", label_r, right=True, size=56))
+def _two_axes(label_t: str, label_r: str, log: bool = False) -> tuple[uplot.Axis, ...]:
+    return (
+        {"label": "iteration", "space": 50},
+        _y_axis("t", label_t, log=log),
+        _y_axis("r", label_r, right=True, size=56, log=log),
+    )
 
 
 def _empty(n: int) -> tuple[NDArray[np.float64], ...]:
@@ -74,7 +83,7 @@ def _pose_plot(
         _six_series(*units, names),
         title=title,
         scales={**_X_LINEAR, "t": scale, "r": scale},
-        axes=_two_axes(*axis_labels),
+        axes=_two_axes(*axis_labels, log=scale is _LOG),
         legend=_QUIET,
         height=height,
     )
@@ -127,7 +136,11 @@ class PlotsPanel:
                 ),
                 title="e_I and e_G per pixel (Fig. 4c, log)",
                 scales={**_X_LINEAR, "eI": _LOG, "eG": _LOG},
-                axes=({"label": "iteration", "space": 50}, _y_axis("eI", "e_I/px"), _y_axis("eG", "e_G/px", True)),
+                axes=(
+                    {"label": "iteration", "space": 50},
+                    _y_axis("eI", "e_I/px", log=True),
+                    _y_axis("eG", "e_G/px", True, log=True),
+                ),
                 legend={"live": False},
                 height=h,
             )
@@ -156,7 +169,7 @@ class PlotsPanel:
                 ),
                 title="G vs z (Fig. 3), marker at the current z",
                 scales={**_X_LINEAR, "y": _LOG},
-                axes=({"label": "stage z (µm)", "space": 50}, _y_axis("y", "G/px")),
+                axes=({"label": "stage z (µm)", "space": 50}, _y_axis("y", "G/px", log=True)),
                 legend={"live": False},
                 height=h,
             )
