@@ -8,8 +8,10 @@ the servo keeps running: first it converges (the transient), then it holds the t
     (first 40 iterations: large blur) and over the steady state (holding the target);
   * image frames per second the browser received and decoded for the live microscope image
     (a page-side counter of the <img>'s load events; goal >= 20), and what the server pushed;
-  * the delay from a light-slider key press in the browser to the first servo iteration that
-    used the new level (goal < 100 ms), median and worst of several presses.
+  * the delay from typing a light level in the browser to the first servo iteration that used
+    it, median and worst of several edits: it includes the pause after which a typed number
+    applies (webapp.panels.number_box.SETTLE_S, 0.6 s); ``callback_to_servo_ms`` is the lab's
+    part alone, from the box posting the level to its first iteration (goal < 100 ms).
 It also prints the machine's load: on a shared 2-CPU machine other work changes every figure.
 Everything started here (server, lab threads, browser) is stopped before it exits.
 """
@@ -41,10 +43,9 @@ FRAME_COUNTER_JS = """(label) => {
 }"""
 
 
-def slider_for(page, label: str):
-    """The role=slider element of the viser slider labelled ``label``."""
-    for_id = page.locator("label", has_text=label).first.get_attribute("for")
-    return page.locator(f"[id='{for_id}']").get_by_role("slider")
+def box_for(page, label: str):
+    """The text input of the number box labelled ``label`` (in the label's Flex row)."""
+    return page.locator("label", has_text=label).first.locator("xpath=../../..").locator("input").first
 
 
 def cpu_ticks() -> tuple[int, int]:
@@ -124,9 +125,9 @@ def run(seconds: float, presses: int) -> dict:
                 lab.post(SetSpeed(25.0))
                 capped, capped_frames, capped_pushed = window()
 
-                # 3. Slider -> servo: a key press on the light slider until an iteration uses the level
-                # (half the presses at the real-time cap, half flat out).
-                light = slider_for(page, "Light level")
+                # 3. Box -> servo: a light level typed until an iteration uses it
+                # (half the edits at the real-time cap, half flat out).
+                light = box_for(page, "Light level")
                 latencies: dict[str, list[float]] = {"capped": [], "flat out": []}
                 server_side: list[float] = []
                 posted: list[tuple[float, float]] = []  # when the GUI callback posted each SetLight
@@ -135,19 +136,17 @@ def run(seconds: float, presses: int) -> dict:
                 def timed_post(cmd, post=post):
                     if isinstance(cmd, SetLight):
                         posted.append((time.monotonic(), float(cmd.level)))
-                    post(cmd)
+                    return post(cmd)
 
                 lab.post = timed_post  # instrumentation: the panels call lab.post at click time
                 for k in range(presses):
                     if k == presses // 2:
                         lab.post(SetSpeed(None))
                         time.sleep(0.5)
-                    before = float(light.get_attribute("aria-valuenow"))
-                    key, target = ("ArrowLeft", round(before - 0.01, 2)) if k % 2 else \
-                        ("ArrowRight", round(before + 0.01, 2))
-                    light.focus()
+                    before = float(light.input_value())
+                    target = round(before - 0.01, 2) if k % 2 else round(before + 0.01, 2)
                     pressed = time.monotonic()
-                    light.press(key)
+                    light.fill(f"{target:g}")
 
                     def first_use(x, target=target, pressed=pressed):
                         for rec, t in zip(x.records[-50:], x.record_times[-50:]):

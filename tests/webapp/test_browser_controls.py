@@ -19,6 +19,7 @@ import pytest
 from core.servo.config import TrialConfig
 from tests.webapp.conftest import start_app
 from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playwright)
+    Page,
     box,
     browser,
     click,
@@ -28,8 +29,6 @@ from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playw
     wait_shown_iteration,
 )
 from webapp.lab.commands import Pause, Reset, SetDesiredPose
-
-from playwright.sync_api import Page  # noqa: E402  (after test_browser's skip)
 
 ROOT = Path(__file__).resolve().parents[2]
 SHOTS = Path("/tmp/hvslab-browser-controls")

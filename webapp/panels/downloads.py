@@ -59,10 +59,9 @@ class Downloads:
     def show(self, snap: LabSnapshot) -> None:
         past: Any = self.past_trial  # viser types its value as read-only; assigning it is its public API
         names = tuple(t.name for t in snap.past_trials) or (NONE_YET,)
-        if tuple(past.options) != names:
-            keep = past.value
+        if tuple(past.options) != names:  # a trial ended: offer it
             past.options = names
-            past.value = keep if keep in names else names[0]
+            past.value = names[0]
             self.download_past.disabled = names == (NONE_YET,)
 
     def _send_png(self, event) -> None:

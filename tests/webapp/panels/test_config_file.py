@@ -7,10 +7,10 @@ import asyncio
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from core.servo.config import TrialConfig
 from viser import UploadedFile
 from viser._gui_handles import GuiEvent
+
+from core.servo.config import TrialConfig
 from webapp.panels.config_file import MAX_CONFIG_BYTES, config_from_file, config_toml
 
 

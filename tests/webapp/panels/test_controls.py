@@ -103,3 +103,16 @@ def test_presets_and_random_start(app, gui, panels):
     assert s.config.scenario.name == "paper-6dof" and s.iteration == 0
     s = gui.click(p.random_start)
     assert s.config.scenario.name == "random"
+
+
+def test_a_refused_choice_shows_the_lab_state_again(app, gui, panels):
+    """The method dropdown showed "intensity" after the lab refused it (issue 19 item 2)."""
+    p = panels
+    gui.set(p.desired[4], 3.0)  # 3° of ry: the intensity law cannot start from there
+    s = gui.set(p.method, "intensity")
+    assert s.config.method == "hybrid" and s.notices[-1].title == "Refused"
+    s = gui.settle()
+    assert p.method.value == "hybrid"
+    gui.set(p.desired[4], 0.0)
+    s = gui.click(p.random_start)
+    assert p.preset.value == "random" == s.config.scenario.name
