@@ -45,7 +45,8 @@ FRAME_COUNTER_JS = """(label) => {
 
 def box_for(page, label: str):
     """The text input of the number box labelled ``label`` (in the label's Flex row)."""
-    return page.locator("label", has_text=label).first.locator("xpath=../../..").locator("input").first
+    row = page.locator("label", has_text=label).first.locator("xpath=../../..")
+    return row.locator("input:not([type=hidden])").first
 
 
 def cpu_ticks() -> tuple[int, int]:

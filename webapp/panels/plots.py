@@ -42,7 +42,7 @@ _TICK_SPACE = 36
 """Least pixels between two tick labels on a y axis (uPlot's default crowds the log axes)."""
 
 
-def _y_axis(scale: str, label: str, right: bool = False, size: int = 62, log: bool = False) -> uplot.Axis:
+def _y_axis(scale: str, label: str, right: bool = False, size: int = 54, log: bool = False) -> uplot.Axis:
     """A y axis whose tick labels keep apart; on a log axis without uPlot's tick per minor
     decade step (eight of them per decade drew a dark bar beside the labels)."""
     axis: uplot.Axis = {"scale": scale, "label": label, "size": size, "space": _TICK_SPACE}
@@ -58,7 +58,7 @@ def _two_axes(label_t: str, label_r: str, log: bool = False) -> tuple[uplot.Axis
     return (
         {"label": "iteration", "space": 50},
         _y_axis("t", label_t, log=log),
-        _y_axis("r", label_r, right=True, size=56, log=log),
+        _y_axis("r", label_r, right=True, size=48, log=log),
     )
 
 
