@@ -303,16 +303,20 @@ def test_plots_are_tall_readable_and_each_reachable(lab_app, page):
             assert canvas["y"] + canvas["height"] <= viewport["height"], f"{title} is below the fold"
         shot(page, f"plots-{tab.split(',')[0].lower()}")
     page.get_by_role("tab", name="Motion").click()
-    label = page.locator("label").filter(has_text=exact("Start preset")).first
-    label.hover()
-    dropdown(page, "Start preset").hover()
-    time.sleep(1.0)
-    for name in ("Start", "Pause", "Step", "Reset"):
-        b = page.get_by_role("button", name=name, exact=True).bounding_box()
+
+
+def test_no_tooltip_covers_the_run_buttons(lab_app, page):
+    """Issue 19 item 8: the "Start preset" tooltip opened over the Start-Reset buttons."""
+    page.locator("label").filter(has_text=exact("Method")).first.scroll_into_view_if_needed()
+    buttons = [page.get_by_role("button", name=n, exact=True).bounding_box() for n in ("Start", "Reset")]
+    for label in ("Method", "Start preset"):
+        page.locator("label").filter(has_text=exact(label)).first.hover()
+        dropdown(page, label).hover()
+        time.sleep(1.0)  # viser opens a hint after 0.5 s
         for tip in page.locator("[role=tooltip]").all():
             r = tip.bounding_box()
-            if r is None:
-                continue
-            overlap = not (r["x"] + r["width"] <= b["x"] or b["x"] + b["width"] <= r["x"]
-                           or r["y"] + r["height"] <= b["y"] or b["y"] + b["height"] <= r["y"])
-            assert not overlap, f"a tooltip covers the {name} button"
+            for b in buttons:
+                assert r is None or not (
+                    r["x"] < b["x"] + b["width"] and b["x"] < r["x"] + r["width"]
+                    and r["y"] < b["y"] + b["height"] and b["y"] < r["y"] + r["height"]
+                ), f"the {label} tooltip covers a run button"

@@ -82,8 +82,7 @@ class TrialControls:
                 "Method",
                 c.METHODS,
                 initial_value=cfg.method,
-                hint="The control law; changing it re-arms the trial",
-            )
+            )  # no hint: a tooltip here opens over the Start-Reset buttons
             widgets.choice(self.method, c.METHODS, c.SetMethod)
             names = (*SCENARIOS, RANDOM)
             self.preset = gui.add_dropdown(
