@@ -13,7 +13,8 @@ from __future__ import annotations
 import asyncio
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import viser
 
@@ -21,11 +22,27 @@ from webapp.lab.commands import Command
 from webapp.lab.snapshot import LabSnapshot
 from webapp.panels import notifications
 
-if TYPE_CHECKING:
-    from webapp.panels.widgets import NumberRange, Widgets
-
 SETTLE_S = 0.6
 """Pause in typing after which a typed number applies."""
+
+
+@dataclass(frozen=True)
+class NumberRange:
+    lo: float
+    hi: float
+    step: float
+
+
+class Host(Protocol):
+    """What a box needs of :class:`~webapp.panels.widgets.Widgets`."""
+
+    server: viser.ViserServer
+
+    def on_update(self, h, fn: Callable[[Any], None]) -> None: ...
+    def is_echo(self, h, value: Any) -> bool: ...
+    def push(self, h, value: Any) -> None: ...
+    def post(self, command: Command | None, owner: object = None) -> None: ...
+    def settled(self, owner: object, snap: LabSnapshot) -> bool: ...
 
 
 def number_text(value: float) -> str:
@@ -58,7 +75,7 @@ class NumberBox:
 
     def __init__(
         self,
-        widgets: Widgets,
+        widgets: Host,
         handle: viser.GuiTextHandle,
         rng: NumberRange,
         initial: float,

@@ -10,7 +10,6 @@ from __future__ import annotations
 import sys
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import viser
@@ -19,16 +18,9 @@ from webapp.lab.commands import Command
 from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
 from webapp.panels import notifications
-from webapp.panels.number_box import NumberBox, number_text
+from webapp.panels.number_box import NumberBox, NumberRange, number_text
 
 _MISSING = object()
-
-
-@dataclass(frozen=True)
-class NumberRange:
-    lo: float
-    hi: float
-    step: float
 
 
 class Changes:
