@@ -11,8 +11,6 @@ scientific either: the servo, the stage, the microscope and the scenarios are th
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import queue
 import sys
@@ -28,7 +26,7 @@ from numpy.typing import NDArray
 
 from core.hardware.sample import Die
 from core.hardware.stage import AXES, UnreachablePose
-from core.records import TrialJournal
+from core.records import TrialJournal, records_csv  # noqa: F401 - the download, re-exported
 from core.servo.control import Gains
 from core.servo.loop import IterationRecord, ServoRunner, StopRule, TrialConfig
 from core.studies.scenarios import SCENARIOS, scenario_config, z_sweep
@@ -262,15 +260,6 @@ class LabSnapshot:
     """What drove x, y in the last iteration (:attr:`core.servo.ServoRunner.xy_source`)."""
     residual_ratio: float | None = None
     """The last e_I^2 over what the sensor noise explains (:attr:`core.servo.ServoRunner.residual_ratio`)."""
-
-
-def records_csv(records: tuple[IterationRecord, ...] | list[IterationRecord]) -> str:
-    """The per-iteration records as CSV text (header = IterationRecord.FIELDS)."""
-    out = io.StringIO()
-    w = csv.writer(out, lineterminator="\n")
-    w.writerow(IterationRecord.FIELDS)
-    w.writerows(r.row() for r in records)
-    return out.getvalue()
 
 
 def pose_in_reach(requested: NDArray, anchor: NDArray, acceptable: Callable[[NDArray], tuple[bool, str]],

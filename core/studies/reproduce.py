@@ -37,6 +37,7 @@ from typing import Callable
 import numpy as np
 
 from core.hardware.stage import AXES
+from core.records import REPRODUCIBLE_FIELDS, write_records
 from core.servo.loop import (
     DEG,
     UM,
@@ -480,14 +481,7 @@ def write_report(path: Path, results: dict) -> None:
 
 
 def _write_records_csv(path: Path, t: TrialResult) -> None:
-    drop = {"render_ms", "features_ms", "control_ms"}  # wall-clock times would make runs differ
-    keep = [i for i, f in enumerate(IterationRecord.FIELDS) if f not in drop]
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow([IterationRecord.FIELDS[i] for i in keep])
-        for rec in t.records:
-            row = rec.row()
-            w.writerow([repr(float(row[i])) if i else int(row[i]) for i in keep])
+    write_records(path, t.records, REPRODUCIBLE_FIELDS)  # wall-clock times would make runs differ
 
 
 # -- driver ---------------------------------------------------------------------------------
