@@ -113,6 +113,11 @@ def format_axis_value(axis: int, value: float) -> str:
     return f"{np.rad2deg(value):.4f} deg"
 
 
+def format_axis_excess(axis: int, excess: float) -> str:
+    """How far past a limit, with the digits that show it (µm or degrees, 3 significant)."""
+    return f"{excess * 1e6:.3g} µm" if axis < 3 else f"{np.rad2deg(excess):.3g} deg"
+
+
 def _readonly(a: ArrayLike, shape: tuple[int, ...], name: str) -> Array:
     arr = np.array(a, dtype=float)
     if arr.shape != shape or not np.isfinite(arr).all():
@@ -171,9 +176,11 @@ class StageLimits:
             if not np.isfinite(v):
                 return f"{AXES[i]} is not finite ({v})"
             if v < lo:
-                return f"{AXES[i]} = {format_axis_value(i, v)} below lower limit {format_axis_value(i, lo)}"
+                return (f"{AXES[i]} = {format_axis_value(i, v)} below lower limit {format_axis_value(i, lo)} "
+                        f"by {format_axis_excess(i, lo - v)}")
             if v > hi:
-                return f"{AXES[i]} = {format_axis_value(i, v)} above upper limit {format_axis_value(i, hi)}"
+                return (f"{AXES[i]} = {format_axis_value(i, v)} above upper limit {format_axis_value(i, hi)} "
+                        f"by {format_axis_excess(i, v - hi)}")
         return ""
 
     def quantise(self, pose: ArrayLike) -> Array:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -30,47 +31,54 @@ def iteration_benchmark(max_iterations: int = 150, warmup: int = 3,
     of the machine's CPU time its hypervisor gave to others during the runs (None where the
     kernel does not report it); above a few percent the figures are slowed by it.
     ``step_ms``: the median wall time of a whole :meth:`ServoRunner.step`, which adds the
-    simulated stage's move (reachability, leg lengths) and the record's true pose error.
+    simulated stage's move (reachability, leg lengths) and the record's true pose error;
+    ``step_cpu_ms`` the CPU time of this process over that step (all its threads): a wall time
+    well above it was spent waiting for a core. ``others_cpu_pct``: the share of the machine's
+    CPU time that other processes used during the runs, and ``load_1min`` the load average
+    after them, on ``cpus`` cores: a loaded run shows as such.
     """
     if repeat < 1:
         raise ValueError("repeat must be >= 1")
     die = procedural_die()
     out: dict[str, dict[str, float | None]] = {}
     for w, h in SIZES:
-        before = cpu_times()
+        before, busy_before, own_before = cpu_times(), busy_times(), time.process_time()
         runs = [_timed_trial(scenario_config("paper-6dof", width_px=w, height_px=h, max_iterations=max_iterations),
                              die, warmup) for _ in range(repeat)]
         if len({t.shape for t, _ in runs}) != 1:
             raise ValueError(f"the repeated {w}x{h} trials differ in length: not the same work")
-        times = np.min([t for t, _ in runs], axis=0)  # (iterations, 5): render, features, control, total, step
+        others = others_percent(busy_before, busy_times(), time.process_time() - own_before)
+        times = np.min([t for t, _ in runs], axis=0)  # (iterations, 6): render, features, control, total, step, CPU
         refining = runs[0][1]
-        r, f, c, total, step = times.T
+        r, f, c, total, step, step_cpu = times.T
         out[f"{w}x{h}"] = {
             "render_ms": float(np.median(r)), "features_ms": float(np.median(f)),
             "control_ms": float(np.median(c)), "total_ms": float(np.median(total)), "step_ms": float(np.median(step)),
-            "iterations": len(total), "repeat": repeat,
+            "step_cpu_ms": float(np.median(step_cpu)), "iterations": len(total), "repeat": repeat,
             "approach_total_ms": _median(total[~refining]), "refine_total_ms": _median(total[refining]),
-            "cpu_steal_pct": steal_percent(before, cpu_times()),
+            "cpu_steal_pct": steal_percent(before, cpu_times()), "others_cpu_pct": others,
+            "load_1min": _load_1min(), "cpus": os.cpu_count(),
         }
     return out
 
 
 def _timed_trial(config, die, warmup: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-iteration (render, features, control, total, whole step) ms after ``warmup``, and
-    which iterations refine."""
+    """Per-iteration (render, features, control, total, whole step, the step's CPU) ms after
+    ``warmup``, and which iterations refine."""
     runner = ServoRunner(config, die)
-    recs, step_ms = [], []
+    recs, step_ms, cpu_ms = [], [], []
     while not runner.done:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rec = runner.step()
         step_ms.append((time.perf_counter() - t0) * 1e3)
+        cpu_ms.append((time.process_time() - c0) * 1e3)
         recs.append(rec)
-    recs, step_ms = recs[warmup:], step_ms[warmup:]
+    recs, step_ms, cpu_ms = recs[warmup:], step_ms[warmup:], cpu_ms[warmup:]
     if not recs:
         raise ValueError(f"the {config.width_px}x{config.height_px} trial stopped before the benchmark could time it")
     t = np.array([(rec.render_ms, rec.features_ms, rec.control_ms) for rec in recs])
     refining = np.array([runner.refining_since is not None and rec.iteration >= runner.refining_since for rec in recs])
-    return np.column_stack([t, t.sum(axis=1), step_ms]), refining
+    return np.column_stack([t, t.sum(axis=1), step_ms, cpu_ms]), refining
 
 
 def _median(values: np.ndarray) -> float | None:
@@ -78,8 +86,8 @@ def _median(values: np.ndarray) -> float | None:
     return float(np.median(values)) if values.size else None
 
 
-def cpu_times(stat: str = "/proc/stat") -> tuple[int, int] | None:
-    """(steal, total) CPU time in clock ticks since boot from Linux's ``/proc/stat``, or None."""
+def _cpu_ticks(stat: str) -> list[int] | None:
+    """The machine's CPU time columns (user .. steal, ...) in clock ticks from Linux's ``/proc/stat``."""
     try:
         with open(stat) as f:
             fields = f.readline().split()
@@ -87,8 +95,42 @@ def cpu_times(stat: str = "/proc/stat") -> tuple[int, int] | None:
         return None
     if len(fields) < 9 or fields[0] != "cpu":
         return None
-    ticks = [int(v) for v in fields[1:]]
+    return [int(v) for v in fields[1:]]
+
+
+def cpu_times(stat: str = "/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) CPU time in clock ticks since boot from Linux's ``/proc/stat``, or None."""
+    ticks = _cpu_ticks(stat)
+    if ticks is None:
+        return None
     return ticks[7], sum(ticks[:8])  # user .. steal; guest time is already inside user
+
+
+def busy_times(stat: str = "/proc/stat") -> tuple[float, float] | None:
+    """(busy, total) CPU seconds of the whole machine since boot (busy: not idle, not waiting on I/O)."""
+    ticks = _cpu_ticks(stat)
+    if ticks is None:
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    total = sum(ticks[:8])
+    return (total - ticks[3] - ticks[4]) / hz, total / hz
+
+
+def others_percent(before: tuple[float, float] | None, after: tuple[float, float] | None,
+                   own_cpu_s: float) -> float | None:
+    """Percentage of the machine's CPU time used by other processes between two
+    :func:`busy_times` readings, this process having used ``own_cpu_s``."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    others = (after[0] - before[0]) - own_cpu_s
+    return float(min(100.0, max(0.0, 100.0 * others / (after[1] - before[1]))))
+
+
+def _load_1min() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
 
 
 def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:

@@ -251,8 +251,26 @@ def parts_dir(out: Path) -> Path:
     return out.with_name(out.stem + ".parts")
 
 
+def _file_mode() -> int:
+    """The mode a new file gets from open(): 0o666 less the umask (mkstemp's own is 0o600)."""
+    try:
+        with open("/proc/self/status") as f:
+            umask = next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError):
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
+
+
+def _temporary(path: Path, suffix: str) -> tuple[int, str]:
+    """A temporary file beside ``path`` with the mode the umask gives (replaced onto ``path`` later)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=suffix)
+    os.chmod(fd, _file_mode())
+    return fd, tmp
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    fd, tmp = _temporary(path, path.suffix)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -312,7 +330,7 @@ def write_parquet(path: Path, records: list[dict], metadata: dict) -> None:
     cols = {c: [r[c] for r in records] for c in RECORD_COLUMNS}
     cols["success"] = [is_success(r, metadata["success_um"], metadata["success_deg"]) for r in records]
     table = pa.table(cols).replace_schema_metadata({"hvslab_sweep": json.dumps(metadata, sort_keys=True)})
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
+    fd, tmp = _temporary(path, ".parquet")
     os.close(fd)
     try:
         pq.write_table(table, tmp)

@@ -1,7 +1,8 @@
 """Real-browser tests: Playwright driving Debian chromium (software WebGL) against the lab.
 
-Skipped when chromium or Playwright is missing, except under CI=true, where that is a failure.
-Recipe: DEVELOPERS.md (chromium flags, waiting for the client, finding viser's widgets).
+Each test is skipped (and reported) when chromium or Playwright is missing, except under CI=true,
+where that is a failure. The recipe is in this file: chromium's flags (CHROMIUM_ARGS), waiting for
+the client (open_lab), finding viser's widgets (slider). HVSLAB_CHROMIUM names another chromium.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from core.servo.loop import POSE_UNITS
 from tests.webapp.conftest import start_app
 from webapp.lab import Pause, SetDesiredPose
 
-CHROMIUM = "/usr/bin/chromium"
+CHROMIUM = os.environ.get("HVSLAB_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--enable-unsafe-swiftshader"]
@@ -40,13 +41,15 @@ def _missing() -> str | None:
 
 
 _WHY = _missing()
-if _WHY is not None:
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"browser tests cannot run under CI: {_WHY}", pytrace=False)
-    pytest.skip(_WHY, allow_module_level=True)
+if _WHY is not None and os.environ.get("CI") == "true":
+    pytest.fail(f"browser tests cannot run under CI: {_WHY}", pytrace=False)
+pytestmark = pytest.mark.skipif(_WHY is not None, reason=_WHY or "")  # each test reported as skipped
 
-from playwright.sync_api import Error as PlaywrightError  # noqa: E402
-from playwright.sync_api import Page, sync_playwright
+if _WHY is None:
+    from playwright.sync_api import Error as PlaywrightError
+    from playwright.sync_api import Page, sync_playwright
+else:  # names the skipped tests' definitions use
+    PlaywrightError, Page, sync_playwright = Exception, object, None
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,7 @@ def playwright():
 
 
 def launch(pw):
-    """One browser window (its own profile), launched exactly as DEVELOPERS.md says."""
+    """One browser window (its own profile), with CHROMIUM_ARGS: headless software WebGL, no network chatter."""
     profile = tempfile.mkdtemp(prefix="hvslab-chromium-")
     ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
                                                 args=CHROMIUM_ARGS, viewport={"width": 1400, "height": 900})
@@ -116,7 +119,7 @@ def wait_shown_iteration(page: Page, predicate, timeout: float = 30.0) -> int:
 
 
 def slider(page: Page, label: str):
-    """viser renders <label for=UUID> and the slider root with id=UUID (see DEVELOPERS.md)."""
+    """viser renders <label for=UUID> and the slider root with id=UUID: find the label, then its slider."""
     uuid = page.locator("label", has_text=label).first.get_attribute("for")
     return page.locator(f"[id='{uuid}']").get_by_role("slider")
 

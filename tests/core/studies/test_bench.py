@@ -32,3 +32,19 @@ def test_steal_percent():
     assert steal_percent(None, (40, 1200)) is None
     assert steal_percent((10, 1000), None) is None
     assert steal_percent((10, 1000), (10, 1000)) is None  # no time passed
+
+
+def test_busy_times_and_others_percent(tmp_path):
+    """Issue 18 item 9: what other processes used of the machine while the benchmark ran."""
+    import os
+
+    from core.studies.bench import busy_times, others_percent
+
+    hz = os.sysconf("SC_CLK_TCK")
+    before = busy_times(_stat(tmp_path, "cpu  100 0 100 700 100 0 0 0 0 0"))
+    assert before == pytest.approx((200 / hz, 1000 / hz))  # busy: all but idle (700) and iowait (100)
+    after = (before[0] + 1.5, before[1] + 4.0)  # 1.5 s busy of 4 s of CPU capacity
+    assert others_percent(before, after, own_cpu_s=0.5) == pytest.approx(25.0)
+    assert others_percent(before, after, own_cpu_s=3.0) == 0.0  # never negative
+    assert others_percent(None, after, 0.0) is None
+    assert busy_times(str(tmp_path / "missing")) is None

@@ -289,3 +289,18 @@ def test_failures_are_counted_by_kind_not_by_their_figures():
     assert S.failure_kind(a) == S.failure_kind(b) == "max iterations (400) reached without convergence"
     assert S.failure_kind(drift) == "diverged: the die is drifting out of focus"
     assert S.failure_kind("stage refused the move: unreachable pose: z = 3000.5 µm") == "stage refused the move: unreachable pose"
+
+
+def test_the_sweep_s_files_honour_the_umask(tmp_path):
+    """Issue 18 item 10: mkstemp's 0600 was kept by the replaced Parquet, parts and summary files."""
+    old = os.umask(0o022)
+    try:
+        S.atomic_write_bytes(tmp_path / "s_summary.json", b"{}\n")
+        S.write_parquet(tmp_path / "s.parquet", [{**_fake("paper", 0, "hybrid", True), "cpu_s": 1.0}],
+                        {"success_um": 1.0, "success_deg": 0.1})
+        os.umask(0o077)
+        S.atomic_write_bytes(tmp_path / "private.json", b"{}\n")
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == {"s_summary.json": 0o644, "s.parquet": 0o644, "private.json": 0o600}
