@@ -1,40 +1,76 @@
 """The ``hvslab`` command line: trials, the z sweep, benchmarks, and the web lab.
 
 Offsets and poses at this edge are in µm and degrees; everything inside is SI.
-Bad input gives one line on stderr and exit code 2.
+Bad input gives one line on stderr and exit code 2, never a traceback; every numeric option
+states its range in ``--help`` and is checked while parsing, every output before any work
+(:mod:`hvslab.outputs`). A closed stdout (``hvslab trial | head -1``) ends the command quietly
+with 141, as a Unix tool killed by SIGPIPE does. The servo commands run with one BLAS thread.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
+import contextlib
 import json
+import os
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from hvslab.arguments import finite_number, whole_number
+from hvslab.arguments import (
+    DEFOCUS_GAIN,
+    MAX_ITERATIONS,
+    NOISE,
+    SEED,
+    Number,
+    UsageError,
+    WholeNumber,
+)
+from hvslab.outputs import RULE, check_file, check_folder, make_parent
+
+MAX_OFFSET_UM, MAX_OFFSET_DEG = 100_000.0, 180.0
+"""Bounds of a pose given on the command line (the stage's travel is far smaller, and says so)."""
+MAX_LIGHT_LEVEL = 100.0
+SIGPIPE_EXIT = 128 + 13
+ONE_BLAS_THREAD = ("trial", "sweep-z", "bench", "reproduce", "sweep", "dof-study")
+"""Commands that run the servo loop: numpy's BLAS threads would compete with its worker thread."""
 
 
-class UsageError(Exception):
-    """A bad argument or an impossible request: reported as one line, exit code 2."""
+class _Exit(Exception):
+    """argparse's own exit (``--help``): main returns its status instead of raising SystemExit."""
+
+    def __init__(self, status: int):
+        self.status = status
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # noqa: D401 - argparse hook
+    def error(self, message: str):
         raise UsageError(message)
+
+    def exit(self, status: int = 0, message: str | None = None):
+        if message:
+            sys.stderr.write(message)
+        raise _Exit(status)
+
+    def add_argument(self, *args, **kwargs):
+        """An option whose type has a ``range_text`` gets it appended to its help."""
+        rng = getattr(kwargs.get("type"), "range_text", None)
+        if rng is not None:
+            kwargs["help"] = f"{kwargs.get('help', '')} [{rng}]".lstrip()
+        return super().add_argument(*args, **kwargs)
 
 
 def _vector(text: str) -> tuple[float, ...]:
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not 6 comma-separated numbers") from None
-    if len(values) != 6 or not np.all(np.isfinite(values)):
-        raise argparse.ArgumentTypeError(f"{text!r} must be 6 finite numbers x,y,z (µm),rx,ry,rz (deg)")
+        raise argparse.ArgumentTypeError(f"{text[:60]!r} is not 6 comma-separated numbers") from None
+    if (len(values) != 6 or not np.all(np.isfinite(values)) or max(map(abs, values[:3])) > MAX_OFFSET_UM
+            or max(map(abs, values[3:])) > MAX_OFFSET_DEG):
+        raise argparse.ArgumentTypeError(f"{text[:60]!r} must be 6 finite numbers x,y,z (µm, |v| <= "
+                                         f"{MAX_OFFSET_UM:g}),rx,ry,rz (deg, |v| <= {MAX_OFFSET_DEG:g})")
     return tuple(values)
 
 
@@ -43,88 +79,108 @@ def _light_step(text: str) -> tuple[int, float]:
         it, level = text.split(":")
         step = int(it), float(level)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not ITER:LEVEL, e.g. 8:1.5") from None
-    if step[0] < 0 or not (np.isfinite(step[1]) and step[1] > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: iteration must be >= 0 and level a number > 0")
+        raise argparse.ArgumentTypeError(f"{text[:60]!r} is not ITER:LEVEL, e.g. 8:1.5") from None
+    if not (0 <= step[0] <= MAX_ITERATIONS.high and np.isfinite(step[1]) and 0 < step[1] <= MAX_LIGHT_LEVEL):
+        raise argparse.ArgumentTypeError(f"{text[:60]!r}: iteration must be 0-{MAX_ITERATIONS.high} and level "
+                                         f"a number > 0 and <= {MAX_LIGHT_LEVEL:g}")
     return step
 
 
-def _plot_path(text: str) -> Path:
-    """Where a trial's figure goes: a .png, .pdf or .svg path in an existing folder."""
-    path = Path(text)
-    if path.suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .png, .pdf or .svg")
-    if not path.parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{str(path.parent)!r} is not an existing folder")
-    return path
+def _suffixed(*suffixes: str):
+    def parse(text: str) -> Path:
+        path = Path(text)
+        if path.suffix.lower() not in suffixes:
+            choices = f"{', '.join(suffixes[:-1])} or {suffixes[-1]}"
+            raise argparse.ArgumentTypeError(f"{path.name[:60]!r} must end in {choices}")
+        return path
+
+    return parse
 
 
-def _records_path(text: str) -> Path:
-    """Where per-iteration records go: a .csv or .parquet path (checked before any trial runs)."""
-    path = Path(text)
-    if path.suffix.lower() not in (".csv", ".parquet"):
-        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .csv or .parquet")
-    return path
+_plot_path = _suffixed(".png", ".pdf", ".svg")
+"""Where a figure goes: a .png, .pdf or .svg path."""
+_records_path = _suffixed(".csv", ".parquet")
+"""Where per-iteration records go: a .csv or .parquet path."""
 
 
-_nonneg = finite_number(0.0)
-_positive_int = whole_number(1)
+def _gain_range() -> Number:
+    from core.servo.control import Gains
+
+    return Number(0.0, 1.0 / Gains().dt_s)  # above 1/dt one step overshoots the error
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hvslab", description="Hybrid defocus visual servoing lab (Cui et al., ICRA 2015).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    from core.servo.loop import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
+    from core.studies.scenarios import SCENARIOS
 
-    t = sub.add_parser("trial", help="run one servo trial")
-    t.add_argument("--scenario", default="paper-6dof")
-    t.add_argument("--method", choices=("hybrid", "intensity"), default="hybrid")
-    t.add_argument("--start", type=_vector, help="start offset from the desired pose: x,y,z µm, rx,ry,rz deg")
-    t.add_argument("--desired", type=_vector, help="desired stage pose: x,y,z µm, rx,ry,rz deg")
-    t.add_argument("--light-step", type=_light_step, action="append", help="ITER:LEVEL, repeatable")
-    t.add_argument("--noise", type=_nonneg, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--max-iter", type=_positive_int, default=None)
-    t.add_argument("--lambda", dest="lam", type=_nonneg, default=None, help="gain of eq. 5 (1/s)")
-    t.add_argument("--lambda-z", dest="lam_z", type=_nonneg, default=None, help="gain of eq. 28 (1/s)")
-    t.add_argument("--mu", type=_nonneg, default=None, help="LM damping of eq. 5")
-    t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None)
+    p = _Parser(prog="hvslab", description="Hybrid defocus visual servoing lab (Cui et al., ICRA 2015).",
+                epilog=RULE)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    gain = _gain_range()
+
+    t = sub.add_parser("trial", help="run one servo trial", epilog=RULE)
+    t.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper-6dof",
+                   help="start, target and light schedule (default paper-6dof)")
+    t.add_argument("--method", choices=("hybrid", "intensity"), default="hybrid",
+                   help="the control law: the paper's hybrid (eq. 28) or intensity only (eq. 5)")
+    t.add_argument("--start", type=_vector, metavar="X,Y,Z,RX,RY,RZ",
+                   help=f"start offset from the desired pose: x,y,z µm (|v| <= {MAX_OFFSET_UM:g}), "
+                        f"rx,ry,rz deg (|v| <= {MAX_OFFSET_DEG:g})")
+    t.add_argument("--desired", type=_vector, metavar="X,Y,Z,RX,RY,RZ",
+                   help="desired stage pose: x,y,z µm, rx,ry,rz deg (same bounds)")
+    t.add_argument("--light-step", type=_light_step, action="append", metavar="ITER:LEVEL",
+                   help=f"from iteration ITER (0-{MAX_ITERATIONS.high}) the light is LEVEL "
+                        f"(> 0 and <= {MAX_LIGHT_LEVEL:g}); repeatable")
+    t.add_argument("--noise", type=NOISE, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
+    t.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed")
+    t.add_argument("--max-iter", type=MAX_ITERATIONS, default=None, help="iteration cap (default: the scenario's)")
+    t.add_argument("--lambda", dest="lam", type=gain, default=None, help="gain of eq. 5 (1/s)")
+    t.add_argument("--lambda-z", dest="lam_z", type=gain, default=None, help="gain of eq. 28 (1/s)")
+    t.add_argument("--mu", type=Number(0.0, 1e6), default=None, help="LM damping of eq. 5")
+    t.add_argument("--interaction", choices=("desired", "current", "mean"), default=None,
+                   help="where L_I is built: at I*, at the current image, or their mean")
     t.add_argument("--no-light-compensation", action="store_true", help="the paper's raw intensity error")
     t.add_argument("--focus-wobble", action="store_true",
                    help="hybrid: read the tilt from the blur of the focus dither (beyond the paper; ~2 ms an iteration)")
-    t.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=None, metavar="PX_PER_MM",
+    t.add_argument("--defocus-gain", type=DEFOCUS_GAIN, default=None, metavar="PX_PER_MM",
                    help="m of eq. 15 in blur px per mm of defocus (default 40): the microscope's depth of field")
-    t.add_argument("--projection-distance", type=finite_number(0.0, strict=True), default=None, metavar="MM",
+    t.add_argument("--projection-distance", metavar="MM", default=None,
+                   type=Number(MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3),
                    help="the microscope's perspective centre above the focal plane in mm (default 100)")
     t.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
-    t.add_argument("--out", type=_records_path, help="per-iteration records: .csv or .parquet")
+    t.add_argument("--out", type=_records_path, metavar="FILE", help="per-iteration records: .csv or .parquet")
     t.add_argument("--plot", type=_plot_path, metavar="FILE",
                    help="the trial as a Fig. 4-style figure (.png, .pdf, .svg): velocities, pose error, "
                         "e_I and e_G, the die's trajectory")
 
-    s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3)")
-    s.add_argument("--noise", type=_nonneg, default=1.0)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--defocus-gain", type=finite_number(0.0, strict=True), default=40.0, metavar="PX_PER_MM")
-    s.add_argument("--json", action="store_true")
+    s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3), and where its peak is")
+    s.add_argument("--noise", type=NOISE, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
+    s.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed")
+    s.add_argument("--defocus-gain", type=DEFOCUS_GAIN, default=40.0, metavar="PX_PER_MM",
+                   help="m of eq. 15 in blur px per mm of defocus (default 40)")
+    s.add_argument("--json", action="store_true", help="print z and G as one JSON line")
 
-    b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial")
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--max-iter", type=_positive_int, default=150)
-    b.add_argument("--repeat", type=_positive_int, default=1,
+    b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial, with CPU time and load")
+    b.add_argument("--json", action="store_true", help="print the results as one JSON line")
+    b.add_argument("--max-iter", type=MAX_ITERATIONS, default=150, help="iteration cap (default 150)")
+    b.add_argument("--repeat", type=WholeNumber(1, 100), default=1,
                    help="run the same seeded trial N times; each iteration keeps its fastest run")
     b.add_argument("--one-core", action="store_true",
                    help="run the loop's side work inline instead of on a worker thread (for comparison)")
 
-    pl = sub.add_parser("plot", help="a Fig. 4-style figure of saved records (the web lab's or trial --out's CSV)")
-    pl.add_argument("records", type=Path, help="a records CSV")
-    pl.add_argument("--out", type=_plot_path, help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)")
+    pl = sub.add_parser("plot", help="a Fig. 4-style figure of saved records (the web lab's or trial --out's CSV)",
+                        epilog=RULE)
+    pl.add_argument("records", type=Path, help="a records CSV (with the web lab's JSON beside it, if any)")
+    pl.add_argument("--out", type=_plot_path, metavar="FILE",
+                    help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)")
 
-    w = sub.add_parser("serve", help="start the web lab")
-    w.add_argument("--host", default="127.0.0.1")
-    w.add_argument("--port", type=int, default=8080)
+    w = sub.add_parser("serve", help="start the web lab", epilog=RULE)
+    w.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    w.add_argument("--port", type=WholeNumber(0, 65535), default=8080, help="port (default 8080; 0 = any free)")
     w.add_argument("--records", metavar="DIR", default="hvslab-records",
                    help="save every trial's records there as it runs, one CSV + JSON per trial "
-                        "(default: ./hvslab-records)")
+                        "(default: ./hvslab-records); at start, journals a killed server left "
+                        "running are marked interrupted")
     w.add_argument("--no-records", action="store_true", help="keep the records in memory only")
 
     from hvslab.studies import (
@@ -169,29 +225,21 @@ def trial_config(args: argparse.Namespace):
 
 
 def write_records(path: Path, runner) -> None:
-    from core.servo.loop import IterationRecord
+    """A runner's records to ``path`` (:func:`core.records.write_records`); a bad suffix is a UsageError."""
+    from core.records import write_records as write
 
     try:
-        path = _records_path(str(path))
+        write(_records_path(str(path)), runner.records)
     except argparse.ArgumentTypeError as exc:
         raise UsageError(str(exc)) from None
-    rows = [r.row() for r in runner.records]
-    if path.suffix.lower() == ".parquet":
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        cols = list(zip(*rows)) if rows else [[] for _ in IterationRecord.FIELDS]
-        pq.write_table(pa.table({k: list(c) for k, c in zip(IterationRecord.FIELDS, cols)}), path)
-        return
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(IterationRecord.FIELDS)
-        w.writerows(rows)
 
 
 def cmd_trial(args) -> int:
     from core.servo.loop import ServoRunner
 
+    for option, path, check in (("--out", args.out, check_file), ("--plot", args.plot, check_file)):
+        if path is not None:
+            check(path, option)
     runner = ServoRunner(trial_config(args))
     try:
         for rec in runner.run():
@@ -200,10 +248,11 @@ def cmd_trial(args) -> int:
                 print(f"{rec.iteration:4d}  err x {e[0]:9.3f} y {e[1]:9.3f} z {e[2]:9.3f} µm  "
                       f"rx {e[3]:8.4f} ry {e[4]:8.4f} rz {e[5]:8.4f} deg  eI {rec.eI_per_pixel:9.2f}  "
                       f"sigma {rec.sigma_px:6.2f}px")
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, BrokenPipeError) as stop:
         if args.out is not None and runner.records:  # keep what has run
             write_records(args.out, runner)
-            print(f"hvslab: interrupted; the {len(runner.records)} iterations run are in {args.out}", file=sys.stderr)
+            why = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stdout closed"
+            print(f"hvslab: {why}; the {len(runner.records)} iterations run are in {args.out}", file=sys.stderr)
         raise
     summary = runner.summary()
     if args.out is not None:
@@ -212,7 +261,7 @@ def cmd_trial(args) -> int:
         from core.studies.reproduce import fig4, trial_result
 
         c = runner.config
-        fig4(args.plot, trial_result("trial", "hvslab trial", runner),
+        fig4(make_parent(args.plot), trial_result("trial", "hvslab trial", runner),
              title=f"{c.scenario} · {c.method} (seed {c.seed})")
     if args.json:
         print(json.dumps(summary))
@@ -232,6 +281,8 @@ def cmd_sweep_z(args) -> int:
     else:
         for z, g in zip(zs, G):
             print(f"{z * 1e6:8.1f} µm  G/px {g:10.4f}")
+        k = int(np.argmax(G))
+        print(f"peak: G/px {G[k]:.4f} at z = {zs[k] * 1e6:.1f} µm (step {(zs[1] - zs[0]) * 1e6:.0f} µm)")
     return 0
 
 
@@ -257,31 +308,26 @@ def cmd_bench(args) -> int:
     else:
         for size, r in result.items():
             runs = "" if r["repeat"] == 1 else f", fastest of {r['repeat']} runs"
+            load = "-" if r["load_1min"] is None else f"{r['load_1min']:.2f}"
             print(f"{size:>8}: render {r['render_ms']:.2f} ms, features {r['features_ms']:.2f} ms, "
                   f"control {r['control_ms']:.2f} ms, total {r['total_ms']:.2f} ms (median of {r['iterations']}{runs}; "
-                  f"whole step with the simulated stage {r['step_ms']:.2f} ms; "
+                  f"whole step with the simulated stage {r['step_ms']:.2f} ms wall, {r['step_cpu_ms']:.2f} ms CPU; "
                   f"approach {_ms(r['approach_total_ms'])}, refinement {_ms(r['refine_total_ms'])}; "
-                  f"CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
+                  f"machine: other processes used {_pct(r['others_cpu_pct'])} of its {r['cpus']} cores, "
+                  f"load {load}; CPU stolen by the hypervisor {_pct(r['cpu_steal_pct'])})")
     return 0
 
 
 def cmd_serve(args) -> int:
+    from core.records import mark_interrupted
     from webapp.app import AppSettings, serve
 
-    if not 0 <= args.port <= 65535:
-        raise UsageError(f"port {args.port} is outside 0-65535")
     settings = AppSettings()
     if not args.no_records:
-        folder = Path(args.records).expanduser().resolve()
-        if folder.exists() and not folder.is_dir():
-            raise UsageError(f"--records {args.records}: not a directory")
-        try:  # a real write, not os.access: that one answers for the real uid, and yes for root
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryFile(dir=folder):
-                pass
-        except OSError as exc:
-            raise UsageError(f"--records {args.records}: cannot write there ({exc.strerror or exc}); "
-                             "use another folder or --no-records") from None
+        folder = check_folder(Path(args.records).expanduser().resolve(), "--records")
+        folder.mkdir(parents=True, exist_ok=True)
+        for path in mark_interrupted(folder):
+            print(f"hvslab: {path.name}: a trial a stopped server left running, marked interrupted", file=sys.stderr)
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
     serve(host=args.host, port=args.port, settings=settings)
     return 0
@@ -289,32 +335,57 @@ def cmd_serve(args) -> int:
 
 def cmd_plot(args) -> int:
     """Re-plot saved records; the JSON beside a web-lab CSV gives the trial's status."""
-    from core.records import read_records
+    from core.records import journal_status, read_meta, read_records
     from core.servo.loop import TrialConfig
     from core.studies.reproduce import TrialResult, fig4
 
-    if not args.records.is_file():
-        raise UsageError(f"{args.records}: no such file")
+    out = args.out if args.out is not None else args.records.with_suffix(".png")
     try:
+        if not args.records.is_file():
+            raise UsageError(f"{args.records}: no such file")
+        check_file(out, "--out")
         records = read_records(args.records)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{args.records}: {exc}") from None
+        meta_path = args.records.with_suffix(".json")
+        meta = read_meta(meta_path) if meta_path.is_file() else {}
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UsageError(f"{args.records}: {exc}" if isinstance(exc, OSError) else str(exc)) from None
     if not records:
         raise UsageError(f"{args.records}: no iterations in it")
-    meta_path = args.records.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     summary = meta.get("summary") or {"converged": False, "iterations": len(records)}
-    title = f"{args.records.stem}" + (f" · {meta['status']}" if "status" in meta else "")
+    status = journal_status(meta, records)
+    title = f"{args.records.stem}" + (f" · {status}" if status else "")
     errors_m = np.array([r.error_um_deg[:3] for r in records]) * 1e-6
     trial = TrialResult("plot", str(args.records), TrialConfig(), summary, records, errors_m,
                         np.zeros((1, 1), np.float32), None)
-    out = args.out if args.out is not None else args.records.with_suffix(".png")
-    fig4(out, trial, title=title, trajectory_title="(d) die position from the target (camera frame)")
+    fig4(make_parent(out), trial, title=title, trajectory_title="(d) die position from the target (camera frame)")
     print(f"wrote {out}")
     return 0
 
 
 COMMANDS = {"trial": cmd_trial, "sweep-z": cmd_sweep_z, "bench": cmd_bench, "serve": cmd_serve, "plot": cmd_plot}
+
+
+def _blas_threads(command: str):
+    """One BLAS thread for the servo commands (restored afterwards), none changed for the rest."""
+    if command not in ONE_BLAS_THREAD:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so the interpreter's last flush is silent."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
+def _one_line(exc: Exception, limit: int = 2000) -> str:
+    """The message as one printable line: control characters escaped, at most ``limit`` characters."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(exc))
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -328,10 +399,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         handler = getattr(args, "func", None) or COMMANDS[args.command]
-        return handler(args)
+        with _blas_threads(args.command):
+            rc = handler(args)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+        return rc
+    except _Exit as exc:
+        return exc.status
     except (UsageError, UnreachablePose, ValueError) as exc:
-        print(f"hvslab: error: {exc}", file=sys.stderr)
+        print(f"hvslab: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        _quiet_stdout()
+        return SIGPIPE_EXIT
+    except OSError as exc:  # an output that passed its check and failed later (a full disk, ...)
+        print(f"hvslab: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("hvslab: interrupted", file=sys.stderr)
         return 130

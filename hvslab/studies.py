@@ -44,10 +44,16 @@ from core.studies.sweep import (
     run_sweep,
     summarize,
 )
-from hvslab.arguments import finite_number, whole_number
+from hvslab.arguments import DEFOCUS_GAIN, MAX_ITERATIONS, SEED, WORKERS, Number, WholeNumber
+from hvslab.outputs import RULE, check_files, check_folder
+
+MAX_STARTS = 10_000
+"""Random starts per box: at about a second a trial, 10,000 per box and method is a day's sweep."""
+MAX_SEEDS = 1_000
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    check_folder(args.out, "--out")
     t0 = time.perf_counter()
     results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress)
     for c in results["claims"]:
@@ -61,17 +67,15 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``reproduce`` to an argparse subparsers object; sets ``func``."""
     p = subparsers.add_parser("reproduce", help="run Section IV of the paper and write its figures and report.md",
                               description="Run the paper's experiments (Sec. IV) on the simulator; write "
-                                          "Figs. 3-8 as PNG, report.md and results.json into --out.")
+                                          "Figs. 3-8 as PNG, report.md and results.json into --out.",
+                              epilog=RULE)
     p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
+    p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed (same seed, same numbers)")
     p.add_argument("--quick", action="store_true",
                    help=f"cap trials at {QUICK_MAX_ITERATIONS} iterations instead of {FULL_MAX_ITERATIONS} (CI)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reproduce)
     return p
-
-
-
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -81,7 +85,14 @@ def _methods(text: str) -> tuple[str, ...]:
     return ms
 
 
+def _check_study_outputs(out: Path, *companions: Path) -> None:
+    """The result file, its companions and its parts folder, before any trial spec is built."""
+    check_files("--out", out, *companions)
+    check_folder(parts_dir(out), "--out (its parts folder)")
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
+    _check_study_outputs(args.out, *companion_paths(args.out))
     boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
     specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
     print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
@@ -112,25 +123,26 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         description="Random starts drawn uniformly in boxes of offsets from the desired pose; every method "
                     "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
                     "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
-                    "sweep.parts/ the moment it completes.")
+                    "sweep.parts/ the moment it completes.", epilog=RULE)
     p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
-    p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
+    p.add_argument("--n", type=WholeNumber(1, MAX_STARTS), default=100, help="random starts per box (default 100)")
     p.add_argument("--box", action="append", metavar="NAME=X,Y,Z,RX,RY,RZ",
                    help="a box of half-widths (µm, deg), or 'paper' / 'doubled'; repeatable "
                         "(default: paper and doubled, clipped to the stage's travel)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="existing Dask scheduler, e.g. tcp://HOST:8786 "
                                                           "(default: a LocalCluster on this machine)")
-    p.add_argument("--workers", type=whole_number(0), default=None,
+    p.add_argument("--workers", type=WORKERS, default=None,
                    help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)")
-    p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
+    p.add_argument("--out", type=parquet_path, default=Path("sweep.parquet"),
+                   help="result file (default sweep.parquet)")
     p.add_argument("--resume", action="store_true",
                    help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)")
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
-    p.add_argument("--max-iter", type=whole_number(1), default=DEFAULT_MAX_ITERATIONS,
+    p.add_argument("--seed", type=SEED, default=0, help="sweep seed: the starts and noise seeds")
+    p.add_argument("--max-iter", type=MAX_ITERATIONS, default=DEFAULT_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})")
-    p.add_argument("--success-um", type=finite_number(0.0, strict=True), default=SUCCESS_UM,
+    p.add_argument("--success-um", type=Number(0.0, 10_000.0, strict=True), default=SUCCESS_UM,
                    help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)")
-    p.add_argument("--success-deg", type=finite_number(0.0, strict=True), default=SUCCESS_DEG,
+    p.add_argument("--success-deg", type=Number(0.0, 180.0, strict=True), default=SUCCESS_DEG,
                    help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)
@@ -142,12 +154,13 @@ def parse_microscope(text: str) -> Microscope:
     try:
         m, d = (float(v) for v in text.split(":"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100") from None
+        raise argparse.ArgumentTypeError(f"{text[:60]!r} is not M:D (blur px per mm : projection distance mm), "
+                                         "e.g. 40:100") from None
     lo, hi = MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3
-    if not (math.isfinite(m) and m > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: the defocus gain must be a number > 0 px/mm")
+    if not (math.isfinite(m) and DEFOCUS_GAIN.low < m <= DEFOCUS_GAIN.high):
+        raise argparse.ArgumentTypeError(f"{text[:60]!r}: the defocus gain must be {DEFOCUS_GAIN.range_text} px/mm")
     if not (math.isfinite(d) and lo <= d <= hi):
-        raise argparse.ArgumentTypeError(f"{text!r}: the projection distance must be {lo:g}-{hi:g} mm")
+        raise argparse.ArgumentTypeError(f"{text[:60]!r}: the projection distance must be {lo:g}-{hi:g} mm")
     return Microscope(m, d)
 
 
@@ -155,12 +168,12 @@ def parquet_path(text: str) -> Path:
     """The study's result file: a .parquet path (checked before any trial runs)."""
     path = Path(text)
     if path.suffix.lower() != ".parquet":
-        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .parquet")
+        raise argparse.ArgumentTypeError(f"{path.name[:60]!r} must end in .parquet")
     return path
 
 
-
 def cmd_dof_study(args: argparse.Namespace) -> int:
+    _check_study_outputs(args.out, *dof_companion_paths(args.out))
     microscopes = args.microscope or [Microscope(m, d) for m, d in DEFAULT_MICROSCOPES]
     specs = study_specs(microscopes, args.seeds, args.interaction, args.max_iter)
     print(f"{len(specs)} trials: {len(microscopes)} microscope(s) x {args.seeds} seed(s) x {len(CASES)}",
@@ -184,17 +197,20 @@ def add_dof_study_parser(subparsers) -> argparse.ArgumentParser:
         "dof-study", help="which microscopes (depth of field, perspective) reproduce Sec. IV-B and IV-C",
         description="For each microscope M:D (blur px per mm of defocus : projection distance mm) and seed, "
                     "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
-                    "and says which of the paper's claims hold.")
+                    "and says which of the paper's claims hold.", epilog=RULE)
     p.add_argument("--microscope", type=parse_microscope, action="append", metavar="M:D",
-                   help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
-    p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
+                   help=f"M {DEFOCUS_GAIN.range_text} px/mm, D {MIN_PROJECTION_DISTANCE_M * 1e3:g}-"
+                        f"{MAX_PROJECTION_DISTANCE_M * 1e3:g} mm; repeatable (default: "
+                        + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")")
+    p.add_argument("--seeds", type=WholeNumber(1, MAX_SEEDS), default=1,
+                   help="noise seeds 0..N-1 per microscope (default 1)")
     p.add_argument("--interaction", choices=("current", "desired", "mean"), default="current",
                    help="where the intensity-only law builds L_I (default current: at I* it creeps through heavy "
                         "blur, from 2 mm 377 iterations at m = 15 px/mm and 532 at 17.5, and drifts "
                         "away from focus at m = 40)")
-    p.add_argument("--max-iter", type=whole_number(1), default=DOF_MAX_ITERATIONS,
+    p.add_argument("--max-iter", type=MAX_ITERATIONS, default=DOF_MAX_ITERATIONS,
                    help=f"iteration cap per trial (default {DOF_MAX_ITERATIONS})")
-    p.add_argument("--workers", type=whole_number(0), default=None,
+    p.add_argument("--workers", type=WORKERS, default=None,
                    help="Dask worker processes (default: CPU count; 0 = serial, no Dask)")
     p.add_argument("--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)")
     p.add_argument("--resume", action="store_true", help="skip the trials already done with the same definition")

@@ -77,7 +77,7 @@ def _assert_usage_error(argv):
     ["bench", "--max-iter=-3"],
     ["bench", "--repeat=0"],
     ["trial", "--plot=trial.jpg"],
-    ["trial", "--plot=/no/such/folder/trial.png"],
+    ["trial", "--plot=/proc/no/such/folder/trial.png"],
 ], ids=lambda a: " ".join(a) or "<no args>")
 def test_bad_arguments(argv):
     _assert_usage_error(argv)
@@ -256,6 +256,10 @@ def test_bench_json_keys():
         assert r["step_ms"] > r["total_ms"]  # a whole step also moves the simulated stage
         assert r["refine_total_ms"] is None and r["iterations"] == 9 and r["repeat"] == 2
         assert r["cpu_steal_pct"] is None or 0.0 <= r["cpu_steal_pct"] <= 100.0
+        assert 0 < r["step_cpu_ms"] < 10 * r["step_ms"]  # the CPU time of all the process's threads
+        assert r["others_cpu_pct"] is None or 0.0 <= r["others_cpu_pct"] <= 100.0
+        assert r["load_1min"] is None or r["load_1min"] >= 0.0
+        assert r["cpus"] >= 1
 
 
 def test_trial_switches_map_onto_the_trial_config():
@@ -265,3 +269,194 @@ def test_trial_switches_map_onto_the_trial_config():
     cfg = trial_config(args)
     assert cfg.focus_wobble and not cfg.light_compensation and cfg.scenario == "paper-compare"
     assert not trial_config(build_parser().parse_args(["trial"])).focus_wobble
+
+
+# -- issue 18 ------------------------------------------------------------------------------
+
+
+class _ClosedPipe(io.TextIOBase):
+    """A stdout whose reader has gone (``| head -1``): every write raises BrokenPipeError."""
+
+    def write(self, text):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    def fileno(self):
+        raise io.UnsupportedOperation("no descriptor")
+
+
+def test_a_closed_stdout_ends_quietly_and_keeps_the_records(tmp_path):
+    out_path = tmp_path / "records.csv"
+    err = io.StringIO()
+    with contextlib.redirect_stdout(_ClosedPipe()), contextlib.redirect_stderr(err):
+        rc = main(["trial", "--max-iter=3", f"--out={out_path}"])
+    assert rc == 141 and "Traceback" not in err.getvalue()
+    assert len(out_path.read_text().splitlines()) == 2  # the first iteration ran, then its line failed
+
+
+def test_a_real_broken_pipe_exits_like_a_unix_tool():
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "hvslab", "sweep-z"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the first line
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and err == "", err
+
+
+def _numeric_options():
+    from hvslab.cli import build_parser
+
+    for name, sub in build_parser()._subparsers._group_actions[0].choices.items():
+        for action in sub._actions:
+            if getattr(action.type, "range_text", None) is not None:
+                yield name, action
+
+
+def test_every_numeric_option_states_its_range_and_only_ranged_types_take_numbers():
+    found = list(_numeric_options())
+    assert len(found) >= 24
+    for name, action in found:
+        assert action.help.endswith(f"[{action.type.range_text}]"), (name, action.option_strings)
+    from hvslab.cli import build_parser
+
+    for sub in build_parser()._subparsers._group_actions[0].choices.values():
+        assert not [a for a in sub._actions if a.type in (int, float)], sub.prog
+
+
+@pytest.mark.parametrize("name,option", [(n, a.option_strings[-1]) for n, a in _numeric_options()],
+                         ids=lambda v: str(v))
+@pytest.mark.parametrize("value", ["1e308", "-1e308", "9" * 40, "9" * 400])
+def test_a_huge_number_is_refused_while_parsing(name, option, value, monkeypatch):
+    from core.servo.loop import ServoRunner
+
+    monkeypatch.setattr(ServoRunner, "__init__", lambda *a, **k: pytest.fail("a trial ran"))
+    line, _ = _assert_usage_error([name, f"{option}={value}"])
+    assert option in line
+
+
+@pytest.mark.parametrize("argv", [["trial", "--noise=1e308"], ["trial", "--defocus-gain=1e300"],
+                                  ["trial", "--light-step=0:1e300"], ["trial", "--start=1e308,0,0,0,0,0"],
+                                  ["sweep", "--n=999999999999999999999999999999"], ["serve", "--port=70000"],
+                                  ["trial", "--seed=-1"], ["bench", "--repeat=1000000"]], ids=" ".join)
+def test_the_issue_s_overflows_are_usage_errors(argv):
+    _assert_usage_error(argv)
+
+
+def _good_records(tmp_path):
+    path = tmp_path / "good.csv"
+    rc, _, err = _run(["trial", "--json", "--max-iter=2", f"--out={path}"])
+    assert rc == 0, err
+    return path
+
+
+@pytest.fixture()
+def captured_figure(monkeypatch):
+    """cmd_plot's figure call, captured instead of drawn: (path, trial, title)."""
+    import core.studies.reproduce as R
+
+    calls = []
+    monkeypatch.setattr(R, "fig4", lambda path, trial, title="", **kw: calls.append((path, trial, title)))
+    return calls
+
+
+@pytest.mark.parametrize("what", ["json-list", "json-summary-text", "json-bad-converged", "json-invalid",
+                                  "huge-values", "huge-iteration", "long-field", "nul-byte", "infinite"])
+def test_plot_refuses_a_malformed_file_in_one_line(what, tmp_path, captured_figure):
+    good = _good_records(tmp_path)
+    lines = good.read_text().splitlines()
+    path = tmp_path / "bad.csv"
+    body = {"huge-values": [lines[0], ",".join(["1e308"] * 28)],
+            "huge-iteration": [lines[0], "1e308," + lines[1].split(",", 1)[1]],
+            "long-field": [lines[0], "1" * 200_000],
+            "nul-byte": [lines[0], lines[1].replace(",", "\0", 1)],
+            "infinite": [lines[0], lines[1].rsplit(",", 1)[0] + ",inf"]}.get(what, lines)
+    path.write_text("\n".join(body) + "\n")
+    meta = {"json-list": "[1,2,3]", "json-summary-text": '{"summary": "x"}', "json-invalid": "{",
+            "json-bad-converged": '{"summary": {"converged": "yes", "iterations": 2}}'}
+    if what in meta:
+        path.with_suffix(".json").write_text(meta[what])
+    line, _ = _assert_usage_error(["plot", str(path), f"--out={tmp_path / 'fig.png'}"])
+    assert str(path.with_suffix("")) in line and not captured_figure
+
+
+def test_plot_titles_a_killed_trial_interrupted(tmp_path, captured_figure):
+    from core.records import TrialJournal
+    from core.servo.loop import ServoRunner, TrialConfig
+
+    cfg = TrialConfig(width_px=320, height_px=240, max_iterations=3)
+    journal = TrialJournal(tmp_path, "killed", cfg)
+    for rec in ServoRunner(cfg).run():
+        journal.append(rec)  # never closed: as after kill -9
+    rc, out, err = _run(["plot", str(journal.csv_path)])
+    assert rc == 0, err
+    assert captured_figure[0][2] == "killed · interrupted at iteration 3"
+
+
+def test_serve_marks_stale_journals_before_the_lab_starts(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    import webapp.app
+    from core.records import read_meta
+    from tests.core.test_records import _journal
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    killed = _journal(tmp_path, "killed", pid=int(dead.stdout))
+    seen = []
+    monkeypatch.setattr(webapp.app, "serve", lambda **kw: seen.append(read_meta(killed.meta_path)["status"]))
+    assert main(["serve", f"--records={tmp_path}", "--port=0"]) == 0
+    assert seen == ["interrupted at iteration 2"]
+
+
+def test_a_refusal_says_by_how_much_a_limit_is_passed():
+    line, _ = _assert_usage_error(["trial", "--json", "--start=0,0,-3000.0001,0,0,0"])
+    assert "z = -3000.000 µm below lower limit -3000.000 µm by 0.0001 µm" in line
+
+
+def test_the_servo_commands_run_with_one_blas_thread(monkeypatch):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import hvslab.cli as cli
+
+    seen = {}
+
+    def record(name):
+        def handler(args):
+            seen[name] = {m["num_threads"] for m in threadpool_info() if m["user_api"] == "blas"}
+            return 0
+        return handler
+
+    for name in ("trial", "bench", "sweep-z"):
+        monkeypatch.setitem(cli.COMMANDS, name, record(name))
+    import hvslab.studies as studies
+
+    monkeypatch.setattr(studies, "cmd_reproduce", record("reproduce"))
+    monkeypatch.setattr(studies, "cmd_sweep", record("sweep"))
+    with threadpool_limits(limits=2, user_api="blas"):  # as numpy starts on a 2-core machine
+        for argv in (["trial"], ["bench"], ["sweep-z"], ["reproduce", "--out=/tmp"], ["sweep", "--workers=0"]):
+            assert _run(argv)[0] == 0
+        after = {m["num_threads"] for m in threadpool_info() if m["user_api"] == "blas"}
+    assert seen == {k: {1} for k in ("trial", "bench", "sweep-z", "reproduce", "sweep")}
+    assert after == {2} or after == {1}  # restored (a 1-core BLAS stays 1)
+
+
+def test_help_lists_the_scenarios_and_helps_every_option():
+    from core.studies.scenarios import SCENARIOS
+    from hvslab.cli import build_parser
+
+    rc, out, _ = _run(["trial", "--help"])
+    assert rc == 0 and all(name in out for name in SCENARIOS)
+    assert "Missing folders of an output are made" in out
+    for name, sub in build_parser()._subparsers._group_actions[0].choices.items():
+        for action in sub._actions:
+            assert action.help, (name, action.option_strings or action.dest)
+
+
+def test_sweep_z_text_says_where_the_peak_is():
+    rc, out, err = _run(["sweep-z", "--noise=0"])
+    assert rc == 0, err
+    last = out.splitlines()[-1]
+    assert last.startswith("peak: G/px ") and "at z = " in last
+    z = float(last.split("at z = ")[1].split()[0])
+    assert abs(z) <= 40.0
