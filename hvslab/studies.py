@@ -48,7 +48,12 @@ from core.studies.sweep import (
     run_sweep,
     summarize,
 )
-from hvslab.arguments import finite_number, whole_number
+from hvslab.arguments import DEFOCUS_GAIN, MAX_ITERATIONS, SEED, WORKERS, Number, WholeNumber
+from hvslab.outputs import RULE, check_files, check_folder
+
+MAX_STARTS = 10_000
+"""Random starts per box: at about a second a trial, 10,000 per box and method is a day's sweep."""
+MAX_SEEDS = 1_000
 
 RESULTS_BEGIN, RESULTS_END = "<!-- results:begin -->", "<!-- results:end -->"
 """The README's generated results block lies between these two lines."""
@@ -89,6 +94,7 @@ def update_docs(root: Path, results: dict) -> tuple[Path, Path, Path]:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    check_folder(args.out, "--out")
     t0 = time.perf_counter()
     command = None
     if args.update_docs is not None:
@@ -110,9 +116,10 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
         help="run Section IV of the paper and write its figures and report.md",
         description="Run the paper's experiments (Sec. IV) on the simulator; write "
         "Figs. 3-8 as PNG, report.md and results.json into --out.",
+        epilog=RULE,
     )
     p.add_argument("--out", type=Path, default=Path("reproduction"), help="output directory (default: ./reproduction)")
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sensor-noise seed (same seed, same numbers)")
+    p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed (same seed, same numbers)")
     p.add_argument(
         "--quick",
         action="store_true",
@@ -140,7 +147,14 @@ def _methods(text: str) -> tuple[str, ...]:
     return ms
 
 
+def _check_study_outputs(out: Path, *companions: Path) -> None:
+    """The result file, its companions and its parts folder, before any trial spec is built."""
+    check_files("--out", out, *companions)
+    check_folder(parts_dir(out), "--out (its parts folder)")
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
+    _check_study_outputs(args.out, *companion_paths(args.out))
     boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
     specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
     print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
@@ -186,9 +200,10 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         "runs from the same starts. --out sweep.parquet (one row per trial) also writes "
         "sweep_heatmap.png and sweep_summary.json beside it, and keeps every finished trial in "
         "sweep.parts/ the moment it completes.",
+        epilog=RULE,
     )
     p.add_argument("--methods", type=_methods, default=METHODS, help="comma-separated (default: hybrid,intensity)")
-    p.add_argument("--n", type=whole_number(1), default=100, help="random starts per box (default 100)")
+    p.add_argument("--n", type=WholeNumber(1, MAX_STARTS), default=100, help="random starts per box (default 100)")
     p.add_argument(
         "--box",
         action="append",
@@ -203,32 +218,34 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--workers",
-        type=whole_number(0),
+        type=WORKERS,
         default=None,
         help="LocalCluster worker processes (default: CPU count; 0 = serial, no Dask)",
     )
-    p.add_argument("--out", type=Path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)")
+    p.add_argument(
+        "--out", type=parquet_path, default=Path("sweep.parquet"), help="result file (default sweep.parquet)"
+    )
     p.add_argument(
         "--resume",
         action="store_true",
         help="skip the trials already done (in sweep.parts/ or sweep.parquet for --out sweep.parquet)",
     )
-    p.add_argument("--seed", type=whole_number(0), default=0, help="sweep seed: the starts and noise seeds")
+    p.add_argument("--seed", type=SEED, default=0, help="sweep seed: the starts and noise seeds")
     p.add_argument(
         "--max-iter",
-        type=whole_number(1),
+        type=MAX_ITERATIONS,
         default=DEFAULT_MAX_ITERATIONS,
         help=f"iteration cap per trial (default {DEFAULT_MAX_ITERATIONS})",
     )
     p.add_argument(
         "--success-um",
-        type=finite_number(0.0, strict=True),
+        type=Number(0.0, 10_000.0, strict=True),
         default=SUCCESS_UM,
         help=f"success: converged and translation error within this (default {SUCCESS_UM:g} µm)",
     )
     p.add_argument(
         "--success-deg",
-        type=finite_number(0.0, strict=True),
+        type=Number(0.0, 180.0, strict=True),
         default=SUCCESS_DEG,
         help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)",
     )
@@ -243,13 +260,13 @@ def parse_microscope(text: str) -> Microscope:
         m, d = (float(v) for v in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100"
+            f"{text[:60]!r} is not M:D (blur px per mm : projection distance mm), e.g. 40:100"
         ) from None
     lo, hi = MIN_PROJECTION_DISTANCE_M * 1e3, MAX_PROJECTION_DISTANCE_M * 1e3
-    if not (math.isfinite(m) and m > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: the defocus gain must be a number > 0 px/mm")
+    if not (math.isfinite(m) and DEFOCUS_GAIN.low < m <= DEFOCUS_GAIN.high):
+        raise argparse.ArgumentTypeError(f"{text[:60]!r}: the defocus gain must be {DEFOCUS_GAIN.range_text} px/mm")
     if not (math.isfinite(d) and lo <= d <= hi):
-        raise argparse.ArgumentTypeError(f"{text!r}: the projection distance must be {lo:g}-{hi:g} mm")
+        raise argparse.ArgumentTypeError(f"{text[:60]!r}: the projection distance must be {lo:g}-{hi:g} mm")
     return Microscope(m, d)
 
 
@@ -257,11 +274,12 @@ def parquet_path(text: str) -> Path:
     """The study's result file: a .parquet path (checked before any trial runs)."""
     path = Path(text)
     if path.suffix.lower() != ".parquet":
-        raise argparse.ArgumentTypeError(f"{path.name!r} must end in .parquet")
+        raise argparse.ArgumentTypeError(f"{path.name[:60]!r} must end in .parquet")
     return path
 
 
 def cmd_dof_study(args: argparse.Namespace) -> int:
+    _check_study_outputs(args.out, *dof_companion_paths(args.out))
     microscopes = args.microscope or [Microscope(m, d) for m, d in DEFAULT_MICROSCOPES]
     specs = study_specs(microscopes, args.seeds, args.interaction, args.max_iter)
     print(
@@ -301,15 +319,21 @@ def add_dof_study_parser(subparsers) -> argparse.ArgumentParser:
         description="For each microscope M:D (blur px per mm of defocus : projection distance mm) and seed, "
         "runs the paper-6dof hybrid, both laws from the paper-compare start and both from 2.8 mm, "
         "and says which of the paper's claims hold.",
+        epilog=RULE,
     )
     p.add_argument(
         "--microscope",
         type=parse_microscope,
         action="append",
         metavar="M:D",
-        help="repeatable (default: " + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES) + ")",
+        help=f"M {DEFOCUS_GAIN.range_text} px/mm, D {MIN_PROJECTION_DISTANCE_M * 1e3:g}-"
+        f"{MAX_PROJECTION_DISTANCE_M * 1e3:g} mm; repeatable (default: "
+        + ", ".join(f"{m:g}:{d:g}" for m, d in DEFAULT_MICROSCOPES)
+        + ")",
     )
-    p.add_argument("--seeds", type=whole_number(1), default=1, help="noise seeds 0..N-1 per microscope (default 1)")
+    p.add_argument(
+        "--seeds", type=WholeNumber(1, MAX_SEEDS), default=1, help="noise seeds 0..N-1 per microscope (default 1)"
+    )
     p.add_argument(
         "--interaction",
         choices=("current", "desired", "mean"),
@@ -320,15 +344,12 @@ def add_dof_study_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-iter",
-        type=whole_number(1),
+        type=MAX_ITERATIONS,
         default=DOF_MAX_ITERATIONS,
         help=f"iteration cap per trial (default {DOF_MAX_ITERATIONS})",
     )
     p.add_argument(
-        "--workers",
-        type=whole_number(0),
-        default=None,
-        help="Dask worker processes (default: CPU count; 0 = serial, no Dask)",
+        "--workers", type=WORKERS, default=None, help="Dask worker processes (default: CPU count; 0 = serial, no Dask)"
     )
     p.add_argument(
         "--out", type=parquet_path, default=Path("dof_study.parquet"), help="result file (default dof_study.parquet)"

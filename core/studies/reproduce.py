@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from core.hardware.stage import AXES
+from core.records import REPRODUCIBLE_FIELDS, write_records
 from core.servo.config import TrialConfig
 from core.servo.record import IterationRecord
 from core.studies.scenarios import offsets_from_um_deg, scenario_config, z_sweep
@@ -719,14 +720,7 @@ def results_page(results: dict) -> str:
 
 
 def _write_records_csv(path: Path, t: TrialResult) -> None:
-    drop = {"render_ms", "features_ms", "control_ms"}  # wall-clock times would make runs differ
-    keep = [i for i, f in enumerate(IterationRecord.FIELDS) if f not in drop]
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow([IterationRecord.FIELDS[i] for i in keep])
-        for rec in t.records:
-            row = rec.row()
-            w.writerow([repr(float(row[i])) if i else int(row[i]) for i in keep])
+    write_records(path, t.records, REPRODUCIBLE_FIELDS)  # wall-clock times would make runs differ
 
 
 # -- driver ---------------------------------------------------------------------------------

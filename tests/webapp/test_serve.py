@@ -115,7 +115,7 @@ def test_a_records_path_that_is_a_file_is_a_usage_error(tmp_path):
     (tmp_path / "f").write_text("x")
     r = subprocess.run([sys.executable, "-m", "hvslab", "serve", "--records", str(tmp_path / "f")], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "not a directory" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "not a folder" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux /proc, where nothing can be created")

@@ -1,9 +1,8 @@
-"""The trials' records: as CSV text for a download, and saved to disk as each trial runs."""
+"""The trials' records kept for download and saved to disk as each trial runs (the text itself
+is written by :mod:`core.records`, the one writer)."""
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from collections import deque
 from collections.abc import Callable
@@ -13,15 +12,6 @@ from core.records import TrialJournal
 from core.servo.config import TrialConfig
 from core.servo.record import IterationRecord
 from webapp.lab.notices import Noticeboard
-
-
-def records_csv(records: tuple[IterationRecord, ...] | list[IterationRecord]) -> str:
-    """The per-iteration records as CSV text (header = IterationRecord.FIELDS)."""
-    out = io.StringIO()
-    w = csv.writer(out, lineterminator="\n")
-    w.writerow(IterationRecord.FIELDS)
-    w.writerows(r.row() for r in records)
-    return out.getvalue()
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ from typing import Any
 
 import viser
 
-from webapp.lab.records import records_csv, trial_name
+from core.records import records_csv
+from webapp.lab.records import trial_name
 from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
 from webapp.panels.config_file import ConfigFile

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from core.records import records_csv
 from core.servo.record import IterationRecord
 from tests.webapp.lab.conftest import FAST
 from webapp.lab.commands import (
@@ -26,7 +27,6 @@ from webapp.lab.commands import (
     Start,
     StepOnce,
 )
-from webapp.lab.records import records_csv
 from webapp.lab.state import LabState
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from webapp.lab.records import records_csv
+from core.records import records_csv
 from webapp.panels.images import images_png
 
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from core.units import POSE_UNITS
 from webapp.lab.commands import LIGHT_RANGE, NOISE_RANGE
-from webapp.panels.controls import GAIN_RANGES, POSE_RANGES, SPEED
+from webapp.panels.controls import SPEED
 from webapp.panels.number_box import parsed_number
 from webapp.panels.widgets import Changes
 
