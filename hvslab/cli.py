@@ -110,6 +110,7 @@ def _suffixed(*suffixes: str):
 _plot_path = _suffixed(".png", ".pdf", ".svg")
 """Where a figure goes: a .png, .pdf or .svg path."""
 _records_path = _suffixed(".csv", ".parquet")
+_config_path = _suffixed(".toml")
 """Where per-iteration records go: a .csv or .parquet path."""
 
 
@@ -131,13 +132,26 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--scenario",
         choices=tuple(SCENARIOS),
-        default="paper-6dof",
-        help="start, target and light schedule (default paper-6dof)",
+        default=None,
+        help="start, target and light schedule (default paper-6dof, or the --config file's)",
+    )
+    t.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="the trial's whole configuration from a TOML file (written by --save-config or the web lab); "
+        "the other options given override it",
+    )
+    t.add_argument(
+        "--save-config",
+        type=_config_path,
+        metavar="FILE",
+        help="write the trial's whole configuration to this TOML file before it runs",
     )
     t.add_argument(
         "--method",
         choices=tuple(LAWS),
-        default="hybrid",
+        default=None,
         help="the control law: the paper's hybrid (eqs. 27-28), intensity only (eq. 5) or "
         "Gauss-Newton (eq. 3, ViSP's vpServo)",
     )
@@ -162,8 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"from iteration ITER (0-{MAX_ITERATIONS.high}) the light is LEVEL "
         f"(> 0 and <= {MAX_LIGHT_LEVEL:g}); repeatable",
     )
-    t.add_argument("--noise", type=NOISE, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
-    t.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed")
+    t.add_argument("--noise", type=NOISE, default=None, help="sensor noise scale (1 = data sheet, 0 = off; default 1)")
+    t.add_argument("--seed", type=SEED, default=None, help="sensor-noise seed (default 0)")
     t.add_argument("--max-iter", type=MAX_ITERATIONS, default=None, help="iteration cap (default: the scenario's)")
     t.add_argument("--lambda", dest="lam", type=gain, default=None, help="gain of eq. 5 (1/s)")
     t.add_argument("--lambda-z", dest="lam_z", type=gain, default=None, help="gain of eq. 28 (1/s)")
@@ -286,10 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def trial_config(args: argparse.Namespace):
+    from core.servo.config import TrialConfig
     from core.servo.laws import Gains
-    from core.studies.scenarios import offsets_from_um_deg, scenario_config
+    from core.studies.scenarios import SCENARIOS, offsets_from_um_deg, scenario_config
 
-    overrides: dict = {"method": args.method, "noise": args.noise, "seed": args.seed}
+    given = (("method", args.method), ("noise", args.noise), ("seed", args.seed))
+    overrides: dict = {name: value for name, value in given if value is not None}
     if args.start is not None:
         overrides["start_offset"] = offsets_from_um_deg(args.start)
     if args.desired is not None:
@@ -311,7 +327,13 @@ def trial_config(args: argparse.Namespace):
     gains = {k: getattr(args, k) for k in ("lam", "lam_z", "mu") if getattr(args, k) is not None}
     if gains:
         overrides["gains"] = replace(Gains(), **gains)
-    return scenario_config(args.scenario, **overrides)
+    if args.config is None:
+        return scenario_config(args.scenario or "paper-6dof", **overrides)
+    base = TrialConfig.load(args.config)  # ValueError (one line) on a bad file
+    if args.scenario is not None:
+        s = SCENARIOS[args.scenario]
+        base = base.updated(scenario=s.name, start_offset=s.start_offset, light_steps=s.light_steps)
+    return base.updated(**overrides)
 
 
 def write_records(path: Path, runner) -> None:
@@ -327,10 +349,13 @@ def write_records(path: Path, runner) -> None:
 def cmd_trial(args) -> int:
     from core.trial import ServoRunner
 
-    for option, path, check in (("--out", args.out, check_file), ("--plot", args.plot, check_file)):
+    for option, path in (("--out", args.out), ("--plot", args.plot), ("--save-config", args.save_config)):
         if path is not None:
-            check(path, option)
-    runner = ServoRunner(trial_config(args))
+            check_file(path, option)
+    config = trial_config(args)
+    if args.save_config is not None:
+        config.save(make_parent(args.save_config))
+    runner = ServoRunner(config)
     try:
         for rec in runner.run():
             if not args.json:

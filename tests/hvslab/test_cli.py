@@ -35,50 +35,54 @@ def _assert_usage_error(argv):
     return lines[0], out
 
 
-@pytest.mark.parametrize("argv", [
-    [],
-    ["nonsense"],
-    ["trial", "--start=1,2,3"],
-    ["trial", "--start=1,2,3,4,5,6,7"],
-    ["trial", "--start=a,b,c,d,e,f"],
-    ["trial", "--start=1;2;3;4;5;6"],
-    ["trial", "--start="],
-    ["trial", "--start=nan,0,0,0,0,0"],
-    ["trial", "--start=0,0,inf,0,0,0"],
-    ["trial", "--desired=0,0,0,0,0"],
-    ["trial", "--lambda=-1"],
-    ["trial", "--lambda=nan"],
-    ["trial", "--lambda-z=-0.5"],
-    ["trial", "--mu=inf"],
-    ["trial", "--noise=-1"],
-    ["trial", "--max-iter=0"],
-    ["trial", "--max-iter=2.5"],
-    ["trial", "--seed=x"],
-    ["trial", "--method=newton"],
-    ["trial", "--interaction=median"],
-    ["trial", "--defocus-gain=0"],
-    ["trial", "--defocus-gain=-40"],
-    ["trial", "--projection-distance=5"],
-    ["trial", "--projection-distance=20000"],
-    ["trial", "--projection-distance=nan"],
-    ["trial", "--projection-distance=abc"],
-    ["sweep-z", "--defocus-gain=nan"],
-    ["trial", "--scenario=no-such-scenario"],
-    ["trial", "--light-step=garbage"],
-    ["trial", "--light-step=8"],
-    ["trial", "--light-step=8:x"],
-    ["trial", "--light-step=8:1.5:2"],
-    ["trial", "--light-step=-1:1.5"],
-    ["trial", "--light-step=8:0"],
-    ["trial", "--light-step=8:nan"],
-    ["trial", "--light-step=1.5:8"],
-    ["trial", "--bogus-flag"],
-    ["sweep-z", "--noise=abc"],
-    ["bench", "--max-iter=-3"],
-    ["bench", "--repeat=0"],
-    ["trial", "--plot=trial.jpg"],
-    ["trial", "--plot=/proc/no/such/folder/trial.png"],
-], ids=lambda a: " ".join(a) or "<no args>")
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["nonsense"],
+        ["trial", "--start=1,2,3"],
+        ["trial", "--start=1,2,3,4,5,6,7"],
+        ["trial", "--start=a,b,c,d,e,f"],
+        ["trial", "--start=1;2;3;4;5;6"],
+        ["trial", "--start="],
+        ["trial", "--start=nan,0,0,0,0,0"],
+        ["trial", "--start=0,0,inf,0,0,0"],
+        ["trial", "--desired=0,0,0,0,0"],
+        ["trial", "--lambda=-1"],
+        ["trial", "--lambda=nan"],
+        ["trial", "--lambda-z=-0.5"],
+        ["trial", "--mu=inf"],
+        ["trial", "--noise=-1"],
+        ["trial", "--max-iter=0"],
+        ["trial", "--max-iter=2.5"],
+        ["trial", "--seed=x"],
+        ["trial", "--method=newton"],
+        ["trial", "--interaction=median"],
+        ["trial", "--defocus-gain=0"],
+        ["trial", "--defocus-gain=-40"],
+        ["trial", "--projection-distance=5"],
+        ["trial", "--projection-distance=20000"],
+        ["trial", "--projection-distance=nan"],
+        ["trial", "--projection-distance=abc"],
+        ["sweep-z", "--defocus-gain=nan"],
+        ["trial", "--scenario=no-such-scenario"],
+        ["trial", "--light-step=garbage"],
+        ["trial", "--light-step=8"],
+        ["trial", "--light-step=8:x"],
+        ["trial", "--light-step=8:1.5:2"],
+        ["trial", "--light-step=-1:1.5"],
+        ["trial", "--light-step=8:0"],
+        ["trial", "--light-step=8:nan"],
+        ["trial", "--light-step=1.5:8"],
+        ["trial", "--bogus-flag"],
+        ["sweep-z", "--noise=abc"],
+        ["bench", "--max-iter=-3"],
+        ["bench", "--repeat=0"],
+        ["trial", "--plot=trial.jpg"],
+        ["trial", "--plot=/proc/no/such/folder/trial.png"],
+    ],
+    ids=lambda a: " ".join(a) or "<no args>",
+)
 def test_bad_arguments(argv):
     _assert_usage_error(argv)
 
@@ -179,8 +183,11 @@ def test_plot_saved_records(tmp_path):
     rc, out, err = _run(["plot", str(records)])
     assert rc == 0 and err == "" and (tmp_path / "run.png").read_bytes()[:4] == b"\x89PNG"
     (tmp_path / "other.txt").write_text("not records\n")
-    for argv in (["plot", str(tmp_path / "missing.csv")], ["plot", str(tmp_path / "other.txt")],
-                 ["plot", str(records), "--out", str(tmp_path / "fig.gif")]):
+    for argv in (
+        ["plot", str(tmp_path / "missing.csv")],
+        ["plot", str(tmp_path / "other.txt")],
+        ["plot", str(records), "--out", str(tmp_path / "fig.gif")],
+    ):
         _assert_usage_error(argv)
 
 
@@ -188,12 +195,20 @@ _HEADER = ",".join(IterationRecord.FIELDS)
 
 
 @settings(derandomize=True, deadline=None, max_examples=40)
-@given(body=st.one_of(st.binary(max_size=300),
-                      st.text(max_size=300).map(lambda t: (_HEADER + "\n" + t).encode("utf-8", "surrogatepass")),
-                      st.lists(st.one_of(st.lists(st.floats().map(repr), min_size=28, max_size=28),
-                                         st.lists(st.sampled_from(["1", "x", "", "1e999"]), min_size=27, max_size=29)),
-                               min_size=1, max_size=3).map(
-                          lambda rows: (_HEADER + "\n" + "\n".join(",".join(r) for r in rows) + "\n").encode())))
+@given(
+    body=st.one_of(
+        st.binary(max_size=300),
+        st.text(max_size=300).map(lambda t: (_HEADER + "\n" + t).encode("utf-8", "surrogatepass")),
+        st.lists(
+            st.one_of(
+                st.lists(st.floats().map(repr), min_size=28, max_size=28),
+                st.lists(st.sampled_from(["1", "x", "", "1e999"]), min_size=27, max_size=29),
+            ),
+            min_size=1,
+            max_size=3,
+        ).map(lambda rows: (_HEADER + "\n" + "\n".join(",".join(r) for r in rows) + "\n").encode()),
+    )
+)
 def test_plot_of_any_file_is_a_figure_or_one_clear_error(body):
     import tempfile
     from pathlib import Path
@@ -262,7 +277,9 @@ def test_bench_json_keys():
 def test_trial_switches_map_onto_the_trial_config():
     from hvslab.cli import build_parser, trial_config
 
-    args = build_parser().parse_args(["trial", "--scenario", "paper-compare", "--focus-wobble", "--no-light-compensation"])
+    args = build_parser().parse_args(
+        ["trial", "--scenario", "paper-compare", "--focus-wobble", "--no-light-compensation"]
+    )
     cfg = trial_config(args)
     assert cfg.focus_wobble and not cfg.light_compensation and cfg.scenario.name == "paper-compare"
     assert not trial_config(build_parser().parse_args(["trial"])).focus_wobble
@@ -294,8 +311,7 @@ def test_a_real_broken_pipe_exits_like_a_unix_tool():
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "hvslab", "sweep-z"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-m", "hvslab", "sweep-z"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # the reader is gone before the first line
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141 and err == "", err
@@ -321,8 +337,9 @@ def test_every_numeric_option_states_its_range_and_only_ranged_types_take_number
         assert not [a for a in sub._actions if a.type in (int, float)], sub.prog
 
 
-@pytest.mark.parametrize("name,option", [(n, a.option_strings[-1]) for n, a in _numeric_options()],
-                         ids=lambda v: str(v))
+@pytest.mark.parametrize(
+    "name,option", [(n, a.option_strings[-1]) for n, a in _numeric_options()], ids=lambda v: str(v)
+)
 @pytest.mark.parametrize("value", ["1e308", "-1e308", "9" * 40, "9" * 400])
 def test_a_huge_number_is_refused_while_parsing(name, option, value, monkeypatch):
     from core.trial import ServoRunner
@@ -332,10 +349,20 @@ def test_a_huge_number_is_refused_while_parsing(name, option, value, monkeypatch
     assert option in line
 
 
-@pytest.mark.parametrize("argv", [["trial", "--noise=1e308"], ["trial", "--defocus-gain=1e300"],
-                                  ["trial", "--light-step=0:1e300"], ["trial", "--start=1e308,0,0,0,0,0"],
-                                  ["sweep", "--n=999999999999999999999999999999"], ["serve", "--port=70000"],
-                                  ["trial", "--seed=-1"], ["bench", "--repeat=1000000"]], ids=" ".join)
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["trial", "--noise=1e308"],
+        ["trial", "--defocus-gain=1e300"],
+        ["trial", "--light-step=0:1e300"],
+        ["trial", "--start=1e308,0,0,0,0,0"],
+        ["sweep", "--n=999999999999999999999999999999"],
+        ["serve", "--port=70000"],
+        ["trial", "--seed=-1"],
+        ["bench", "--repeat=1000000"],
+    ],
+    ids=" ".join,
+)
 def test_the_issue_s_overflows_are_usage_errors(argv):
     _assert_usage_error(argv)
 
@@ -357,20 +384,38 @@ def captured_figure(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("what", ["json-list", "json-summary-text", "json-bad-converged", "json-invalid",
-                                  "huge-values", "huge-iteration", "long-field", "nul-byte", "infinite"])
+@pytest.mark.parametrize(
+    "what",
+    [
+        "json-list",
+        "json-summary-text",
+        "json-bad-converged",
+        "json-invalid",
+        "huge-values",
+        "huge-iteration",
+        "long-field",
+        "nul-byte",
+        "infinite",
+    ],
+)
 def test_plot_refuses_a_malformed_file_in_one_line(what, tmp_path, captured_figure):
     good = _good_records(tmp_path)
     lines = good.read_text().splitlines()
     path = tmp_path / "bad.csv"
-    body = {"huge-values": [lines[0], ",".join(["1e308"] * 28)],
-            "huge-iteration": [lines[0], "1e308," + lines[1].split(",", 1)[1]],
-            "long-field": [lines[0], "1" * 200_000],
-            "nul-byte": [lines[0], lines[1].replace(",", "\0", 1)],
-            "infinite": [lines[0], lines[1].rsplit(",", 1)[0] + ",inf"]}.get(what, lines)
+    body = {
+        "huge-values": [lines[0], ",".join(["1e308"] * 28)],
+        "huge-iteration": [lines[0], "1e308," + lines[1].split(",", 1)[1]],
+        "long-field": [lines[0], "1" * 200_000],
+        "nul-byte": [lines[0], lines[1].replace(",", "\0", 1)],
+        "infinite": [lines[0], lines[1].rsplit(",", 1)[0] + ",inf"],
+    }.get(what, lines)
     path.write_text("\n".join(body) + "\n")
-    meta = {"json-list": "[1,2,3]", "json-summary-text": '{"summary": "x"}', "json-invalid": "{",
-            "json-bad-converged": '{"summary": {"converged": "yes", "iterations": 2}}'}
+    meta = {
+        "json-list": "[1,2,3]",
+        "json-summary-text": '{"summary": "x"}',
+        "json-invalid": "{",
+        "json-bad-converged": '{"summary": {"converged": "yes", "iterations": 2}}',
+    }
     if what in meta:
         path.with_suffix(".json").write_text(meta[what])
     line, _ = _assert_usage_error(["plot", str(path), f"--out={tmp_path / 'fig.png'}"])
@@ -423,6 +468,7 @@ def test_the_servo_commands_run_with_one_blas_thread(monkeypatch):
         def handler(args):
             seen[name] = {m["num_threads"] for m in threadpool_info() if m["user_api"] == "blas"}
             return 0
+
         return handler
 
     for name in ("trial", "bench", "sweep-z"):
@@ -458,3 +504,59 @@ def test_sweep_z_text_says_where_the_peak_is():
     assert last.startswith("peak: G/px ") and "at z = " in last
     z = float(last.split("at z = ")[1].split()[0])
     assert abs(z) <= 40.0
+
+
+def test_a_trial_saves_its_configuration_and_runs_again_from_it(tmp_path):
+    """--save-config writes the whole configuration as TOML; --config runs the same trial from
+    it (the same summary); options given with --config override the file's."""
+    from core.servo.config import TrialConfig
+
+    saved = tmp_path / "deeper" / "trial.toml"
+    argv = [
+        "trial",
+        "--scenario",
+        "paper-compare",
+        "--method",
+        "intensity",
+        "--noise",
+        "0.5",
+        "--max-iter",
+        "3",
+        "--json",
+    ]
+    rc, out, err = _run([*argv, "--save-config", str(saved)])
+    assert rc == 0, err
+    config = TrialConfig.load(saved)
+    assert (
+        config.law.method == "intensity" and config.microscope.noise == 0.5 and config.scenario.name == "paper-compare"
+    )
+    assert config.stop.max_iterations == 3
+    first = json.loads(out.strip().splitlines()[-1])
+    rc, out, err = _run(["trial", "--config", str(saved), "--json"])
+    assert rc == 0, err
+    assert json.loads(out.strip().splitlines()[-1]) == first
+    rc, out, err = _run(["trial", "--config", str(saved), "--method", "hybrid", "--max-iter", "2", "--json"])
+    assert rc == 0, err
+    again = json.loads(out.strip().splitlines()[-1])
+    assert again["method"] == "hybrid" and again["iterations"] == 2 and again["scenario"] == "paper-compare"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [("[law]\nmethod = 3\n", "law.method"), ("nonsense", "not a TOML file"), ("[lab]\n", "unknown section")],
+)
+def test_a_bad_configuration_file_is_one_line_and_exit_2(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    rc, out, err = _run(["trial", "--config", str(path)])
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_save_config_is_checked_before_the_trial_runs(monkeypatch):
+    import core.trial
+
+    monkeypatch.setattr(core.trial.ServoRunner, "__init__", lambda *a, **k: pytest.fail("the trial ran"))
+    rc, out, err = _run(["trial", "--save-config", "/proc/hvslab-nope/c.toml"])
+    assert rc == 2 and "--save-config" in err
+    rc, out, err = _run(["trial", "--save-config", "c.txt"])
+    assert rc == 2 and ".toml" in err
