@@ -7,13 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from core.hardware.stage import StageLimits
 from core.servo.laws import LAWS, Gains, Kinematics, LawInput
 from core.servo.laws.gauss_newton import GaussNewtonLaw, pseudo_inverse_of_gram
 from core.studies.scenarios import offsets_from_um_deg, scenario_config
 from core.trial import ServoRunner
-
-MAX_RATE = np.array(StageLimits().max_speed)
+from tests.core.servo.laws.problems import MAX_RATE
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
