@@ -121,12 +121,31 @@ def _gain_range() -> Bounded:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from core.servo.config import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
-    from core.studies.scenarios import SCENARIOS
-
     p = _Parser(prog="hvslab", description="Hybrid defocus visual servoing lab (Cui et al., ICRA 2015).", epilog=RULE)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    gain = _gain_range()
+
+    _add_trial_parser(sub)
+    _add_sweep_z_parser(sub)
+    _add_bench_parser(sub)
+    _add_plot_parser(sub)
+    _add_calibrate_parser(sub)
+    _add_serve_parser(sub)
+
+    from hvslab.studies import (
+        add_dof_study_parser,
+        add_reproduce_parser,
+        add_sweep_parser,
+    )
+
+    add_reproduce_parser(sub)
+    add_sweep_parser(sub)
+    add_dof_study_parser(sub)
+    return p
+
+
+def _add_trial_parser(sub) -> None:
+    """The ``trial`` subcommand."""
+    from core.studies.scenarios import SCENARIOS
 
     t = sub.add_parser("trial", help="run one servo trial", epilog=RULE)
     t.add_argument(
@@ -179,6 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--noise", type=NOISE, default=None, help="sensor noise scale (1 = data sheet, 0 = off; default 1)")
     t.add_argument("--seed", type=SEED, default=None, help="sensor-noise seed (default 0)")
     t.add_argument("--max-iter", type=MAX_ITERATIONS, default=None, help="iteration cap (default: the scenario's)")
+    _add_trial_law_and_output_options(t)
+
+
+def _add_trial_law_and_output_options(t) -> None:
+    """The trial's gains, law and microscope options, and its outputs."""
+    from core.servo.config import MAX_PROJECTION_DISTANCE_M, MIN_PROJECTION_DISTANCE_M
+
+    gain = _gain_range()
     t.add_argument("--lambda", dest="lam", type=gain, default=None, help="gain of eq. 5 (1/s)")
     t.add_argument("--lambda-z", dest="lam_z", type=gain, default=None, help="gain of eq. 28 (1/s)")
     t.add_argument("--mu", type=Number(0.0, 1e6), default=None, help="LM damping of eq. 5")
@@ -218,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
         "e_I and e_G, the die's trajectory",
     )
 
+
+def _add_sweep_z_parser(sub) -> None:
+    """The ``sweep-z`` subcommand."""
     s = sub.add_parser("sweep-z", help="G per pixel against stage z (Fig. 3), and where its peak is")
     s.add_argument("--noise", type=NOISE, default=1.0, help="sensor noise scale (1 = data sheet, 0 = off)")
     s.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed")
@@ -230,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--json", action="store_true", help="print z and G as one JSON line")
 
+
+def _add_bench_parser(sub) -> None:
+    """The ``bench`` subcommand."""
     b = sub.add_parser("bench", help="median ms per iteration over a paper-6dof trial, with CPU time and load")
     b.add_argument("--json", action="store_true", help="print the results as one JSON line")
     b.add_argument("--max-iter", type=MAX_ITERATIONS, default=150, help="iteration cap (default 150)")
@@ -245,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the loop's side work inline instead of on a worker thread (for comparison)",
     )
 
+
+def _add_plot_parser(sub) -> None:
+    """The ``plot`` subcommand."""
     pl = sub.add_parser(
         "plot", help="a Fig. 4-style figure of saved records (the web lab's or trial --out's CSV)", epilog=RULE
     )
@@ -253,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=_plot_path, metavar="FILE", help="the figure (.png, .pdf, .svg; default: beside the CSV, .png)"
     )
 
+
+def _add_calibrate_parser(sub) -> None:
+    """The ``calibrate`` subcommand."""
     c = sub.add_parser("calibrate", help="m of eq. 15 and the focus from a z-stack (a folder of images or a video)")
     c.add_argument(
         "--zstack",
@@ -266,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true", help="print the result as JSON")
     c.set_defaults(func=cmd_calibrate)
 
+
+def _add_serve_parser(sub) -> None:
+    """The ``serve`` subcommand."""
     w = sub.add_parser("serve", help="start the web lab", epilog=RULE)
     w.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     w.add_argument("--port", type=WholeNumber(0, 65535), default=8080, help="port (default 8080; 0 = any free)")
@@ -286,17 +328,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="another web origin (e.g. http://lab.example:8000) whose pages may drive the lab; "
         "the page's own origin always may (repeatable)",
     )
-
-    from hvslab.studies import (
-        add_dof_study_parser,
-        add_reproduce_parser,
-        add_sweep_parser,
-    )
-
-    add_reproduce_parser(sub)
-    add_sweep_parser(sub)
-    add_dof_study_parser(sub)
-    return p
 
 
 def trial_config(args: argparse.Namespace):

@@ -576,9 +576,15 @@ def write_report(path: Path, results: dict) -> None:
         "## Trials",
         "",
         *_trials_table(results),
+        *_parameters_section(results),
     ]
-    p = results["parameters"]
-    L += [
+    path.write_text("\n".join(L), encoding="utf-8")
+
+
+def _parameters_section(results: dict) -> list[str]:
+    """The report's closing list: the seed, the Fig. 3 sweep, the image, the gains and the stop rule."""
+    tr, g, p = results["trials"], results["fig3"], results["parameters"]
+    return [
         "",
         "## Parameters",
         "",
@@ -595,7 +601,6 @@ def write_report(path: Path, results: dict) -> None:
         "- per-trial configurations are in `results.json` under `configs`.",
         "",
     ]
-    path.write_text("\n".join(L), encoding="utf-8")
 
 
 def _claims_table(results: dict) -> list[str]:

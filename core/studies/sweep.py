@@ -483,6 +483,44 @@ def sweep_metadata(specs: list[TrialSpec], tol_um: float, tol_deg: float) -> dic
     }
 
 
+def _check_sweep(specs: list[TrialSpec], out: Path, workers: int | None) -> None:
+    """A sweep's arguments, refused with a ValueError before any trial runs."""
+    if out.suffix.lower() != ".parquet":
+        raise ValueError(f"--out must end in .parquet, not {out.name!r}")
+    if out.exists() and out.is_dir():
+        raise ValueError(f"--out {out} is a directory")
+    if not specs:
+        raise ValueError("no trials to run")
+    ids = [s.trial_id for s in specs]
+    if len(set(ids)) != len(ids):
+        raise ValueError("trial ids must be unique")
+    if workers is not None and workers < 0:
+        raise ValueError("--workers must be >= 0")
+
+
+def _already_done(specs: list[TrialSpec], out: Path, parts: Path, resume: bool) -> dict[str, dict]:
+    """The trials of ``specs`` already finished with the same definition (``resume``), from the
+    consolidated file and the parts folder; without ``resume`` the old parts are cleared."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts.mkdir(exist_ok=True)
+    for tmp in parts.glob(".tmp-*"):  # left by a writer killed mid-write: never a finished trial
+        tmp.unlink(missing_ok=True)
+    hashes = {s.trial_id: s.spec_hash for s in specs}
+    done: dict[str, dict] = {}
+    if resume:
+        if out.exists():
+            for r in read_parquet_records(out):
+                if hashes.get(r["trial_id"]) == r["spec_hash"]:
+                    done[r["trial_id"]] = r
+        for tid, r in read_parts(parts).items():
+            if hashes.get(tid) == r["spec_hash"]:
+                done[tid] = r
+    else:
+        for p in parts.glob("*.json"):
+            p.unlink()
+    return done
+
+
 def run_sweep(
     specs: list[TrialSpec],
     out: Path | str,
@@ -505,35 +543,9 @@ def run_sweep(
     from tqdm import tqdm
 
     out = Path(out)
-    if out.suffix.lower() != ".parquet":
-        raise ValueError(f"--out must end in .parquet, not {out.name!r}")
-    if out.exists() and out.is_dir():
-        raise ValueError(f"--out {out} is a directory")
-    if not specs:
-        raise ValueError("no trials to run")
-    ids = [s.trial_id for s in specs]
-    if len(set(ids)) != len(ids):
-        raise ValueError("trial ids must be unique")
-    if workers is not None and workers < 0:
-        raise ValueError("--workers must be >= 0")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    _check_sweep(specs, out, workers)
     parts = parts_dir(out)
-    parts.mkdir(exist_ok=True)
-    for tmp in parts.glob(".tmp-*"):  # left by a writer killed mid-write: never a finished trial
-        tmp.unlink(missing_ok=True)
-    hashes = {s.trial_id: s.spec_hash for s in specs}
-    done: dict[str, dict] = {}
-    if resume:
-        if out.exists():
-            for r in read_parquet_records(out):
-                if hashes.get(r["trial_id"]) == r["spec_hash"]:
-                    done[r["trial_id"]] = r
-        for tid, r in read_parts(parts).items():
-            if hashes.get(tid) == r["spec_hash"]:
-                done[tid] = r
-    else:
-        for p in parts.glob("*.json"):
-            p.unlink()
+    done = _already_done(specs, out, parts, resume)
     todo = [s for s in specs if s.trial_id not in done]
     t0 = time.perf_counter()
     bar = tqdm(

@@ -1,11 +1,13 @@
-"""The web lab stays in small pieces: no class over 300 lines, no function over 80 (issue 16)."""
+"""The project stays in small pieces: no class over 300 lines, no function over 80 (issue 16),
+in core/, webapp/ and hvslab/."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-WEBAPP = Path(__file__).resolve().parents[2] / "webapp"
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("core", "webapp", "hvslab")
 MAX_CLASS_LINES = 300
 MAX_FUNCTION_LINES = 80
 
@@ -33,10 +35,10 @@ def oversized(found: list[tuple[str, str, int]]) -> list[str]:
     return [f"{kind} {name}: {n} lines" for kind, name, n in found if n > limits[kind]]
 
 
-def test_no_class_or_function_in_webapp_is_too_long():
-    found = [s for path in sorted(WEBAPP.rglob("*.py"))
-             for s in sizes(path.read_text(encoding="utf-8"), str(path.relative_to(WEBAPP.parent)))]
-    assert len(found) > 50  # the walk sees the package
+def test_no_class_or_function_is_too_long():
+    found = [s for pkg in PACKAGES for path in sorted((ROOT / pkg).rglob("*.py"))
+             for s in sizes(path.read_text(encoding="utf-8"), str(path.relative_to(ROOT)))]
+    assert len(found) > 500  # the walk sees the packages
     assert oversized(found) == []
 
 
