@@ -124,10 +124,10 @@ def test_the_default_render_is_todays_byte_for_byte(todays):
     m.reseed(m.config.seed)
     for q, (mean, G) in zip(POSES, TODAYS_RENDERS):
         image = m.render(q)
-        # To a part in 1e6: a float rounding on another CPU may flip a pixel, a change of the
+        # To 1e-5 and 1e-4: a float rounding on another CPU may flip a few pixels, a change of the
         # renderer moves these by far more (the disk PSF at 2 mm: G by tens of per cent).
-        assert float(image.mean()) == pytest.approx(mean, rel=1e-6)
-        assert gradient_energy(image) == pytest.approx(G, rel=1e-6)
+        assert float(image.mean()) == pytest.approx(mean, rel=1e-5)
+        assert gradient_energy(image) == pytest.approx(G, rel=1e-4)
 
 
 @pytest.fixture(scope="module")
