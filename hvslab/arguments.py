@@ -63,3 +63,56 @@ WORKERS = WholeNumber(0, 256)
 
 class UsageError(Exception):
     """A bad argument or an impossible request: reported as one line, exit code 2."""
+
+
+SAMPLE_SIDE_MM = Number(1.0, 20.0)
+"""A die side in mm: the view is 3.3 mm wide; 20 mm is 8000 texels of 2.5 µm."""
+
+
+def sample_file(text: str):
+    """``--sample IMAGE``: the grey image of a PNG, PGM or TIFF (checked by content, size and pixels)."""
+    from core.hardware.sample_file import read_sample_image
+
+    try:
+        return read_sample_image(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def sample_size(text: str) -> tuple[float, float]:
+    """``--sample-size W,H`` in mm, as (width, height) in metres."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is not W,H (two sides in mm)")
+    return SAMPLE_SIDE_MM(parts[0].strip()) * 1e-3, SAMPLE_SIDE_MM(parts[1].strip()) * 1e-3
+
+
+def add_sample_options(parser: argparse.ArgumentParser) -> None:
+    """``--sample IMAGE`` or ``--sample-seed N``, and ``--sample-size W,H``: the die under the microscope."""
+    from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX
+
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--sample",
+        type=sample_file,
+        metavar="IMAGE",
+        help=f"the die's texture from a PNG, PGM or TIFF (grey, or colour made grey; at most "
+        f"{MAX_SAMPLE_PX}x{MAX_SAMPLE_PX} px and {MAX_SAMPLE_BYTES // 2**20} MiB), seen from above",
+    )
+    which.add_argument("--sample-seed", type=SEED, default=None, help="seed of the procedural die texture (default 0)")
+    parser.add_argument(
+        "--sample-size",
+        type=sample_size,
+        metavar="W,H",
+        default=None,
+        help=f"the die's width and height in mm (default 10,5: the paper's chip) [each {SAMPLE_SIDE_MM.range_text}]",
+    )
+
+
+def sample_die(args: argparse.Namespace):
+    """The die the sample options describe, or None for the default die."""
+    from core.hardware.sample_file import sample_die as die
+
+    if args.sample is None and args.sample_seed is None and args.sample_size is None:
+        return None
+    return die(args.sample_size or (10e-3, 5e-3), args.sample, args.sample_seed or 0)

@@ -29,6 +29,8 @@ from hvslab.arguments import (
     Number,
     UsageError,
     WholeNumber,
+    add_sample_options,
+    sample_die,
 )
 from hvslab.outputs import RULE, check_file, check_folder, make_parent
 
@@ -198,6 +200,7 @@ def _add_trial_parser(sub) -> None:
     t.add_argument("--noise", type=NOISE, default=None, help="sensor noise scale (1 = data sheet, 0 = off; default 1)")
     t.add_argument("--seed", type=SEED, default=None, help="sensor-noise seed (default 0)")
     t.add_argument("--max-iter", type=MAX_ITERATIONS, default=None, help="iteration cap (default: the scenario's)")
+    add_sample_options(t)
     _add_trial_law_and_output_options(t)
 
 
@@ -386,7 +389,7 @@ def cmd_trial(args) -> int:
     config = trial_config(args)
     if args.save_config is not None:
         config.save(make_parent(args.save_config))
-    runner = ServoRunner(config)
+    runner = ServoRunner(config, die=sample_die(args))
     try:
         for rec in runner.run():
             if not args.json:

@@ -54,6 +54,8 @@ __all__ = [
     "Die",
     "procedural_die",
     "die_from_image",
+    "die_from_grey",
+    "grey_image",
     "die_mesh",
 ]
 
@@ -856,6 +858,12 @@ def die_from_image(path: str | Path, spec: DieSpec = DieSpec()) -> Die:
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise ValueError(f"die texture {str(p)!r}: not a readable image")
+    return die_from_grey(grey_image(img, f"die texture {str(p)!r}"), spec)
+
+
+def grey_image(img: NDArray, name: str) -> NDArray:
+    """A decoded image (``cv2.imdecode``'s BGR, BGRA or grey) as one grey channel; ValueError
+    (one line, starting with ``name``) for another layout or one smaller than 64x64 pixels."""
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
@@ -864,12 +872,17 @@ def die_from_image(path: str | Path, spec: DieSpec = DieSpec()) -> Die:
         else:
             img = img[:, :, 0]
     if img.ndim != 2:
-        raise ValueError(f"die texture {str(p)!r}: unsupported image layout {img.shape}")
+        raise ValueError(f"{name}: unsupported image layout {img.shape}")
     if img.shape[0] < _MIN_IMAGE_PX or img.shape[1] < _MIN_IMAGE_PX:
         raise ValueError(
-            f"die texture {str(p)!r}: {img.shape[1]}x{img.shape[0]} px is smaller than the "
-            f"minimum {_MIN_IMAGE_PX}x{_MIN_IMAGE_PX}"
+            f"{name}: {img.shape[1]}x{img.shape[0]} px is smaller than the minimum {_MIN_IMAGE_PX}x{_MIN_IMAGE_PX}"
         )
+    return img
+
+
+def die_from_grey(img: NDArray, spec: DieSpec = DieSpec()) -> Die:
+    """A grey image (from :func:`grey_image`) stretched to [ALBEDO_MIN, ALBEDO_MAX] and resampled
+    to the spec's texel grid, as :func:`die_from_image` describes."""
     g = img.astype(np.float32)
     if not np.all(np.isfinite(g)):
         g = np.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)

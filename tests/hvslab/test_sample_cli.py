@@ -1,0 +1,94 @@
+"""``hvslab trial --sample IMAGE / --sample-seed N / --sample-size W,H``: the user's own die."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tests.hvslab.test_cli import _assert_usage_error, _run
+
+
+def _texture(rows: int = 96, cols: int = 192) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    return cv2.GaussianBlur((rng.random((rows, cols)) * 255).astype(np.uint8), (0, 0), 2)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".pgm", ".tif"])
+def test_a_sample_image_runs_a_trial(tmp_path, suffix):
+    path = tmp_path / f"it{suffix}"
+    image = _texture() if suffix != ".tif" else cv2.cvtColor(_texture(), cv2.COLOR_GRAY2BGR)  # colour made grey
+    assert cv2.imwrite(str(path), image)
+    rc, out, err = _run(["trial", "--sample", str(path), "--max-iter", "2", "--json"])
+    assert rc == 0, err
+    assert json.loads(out)["iterations"] == 2
+
+
+def test_the_sample_changes_what_the_camera_sees(tmp_path):
+    """Another die texture gives another first image error, so the option reaches the microscope."""
+    path = tmp_path / "it.png"
+    cv2.imwrite(str(path), _texture())
+    runs = [
+        _run(["trial", *extra, "--max-iter", "1", "--noise", "0"])
+        for extra in ([], ["--sample", str(path)], ["--sample-seed", "7", "--sample-size", "8,6"])
+    ]
+    assert all(rc == 0 for rc, _, _ in runs)
+    first_lines = {out.splitlines()[0] for _, out, _ in runs}
+    assert len(first_lines) == 3
+
+
+@pytest.mark.parametrize(
+    "name, content, says",
+    [
+        ("text.png", b"hello, not an image\n", "not a PNG, PGM or TIFF"),
+        ("empty.png", b"", "not a PNG, PGM or TIFF"),
+        ("fake.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 40, "not a readable"),
+        ("jpeg.png", cv2.imencode(".jpg", np.zeros((80, 80), np.uint8))[1].tobytes(), "not a PNG, PGM or TIFF"),
+        ("wide.png", cv2.imencode(".png", np.zeros((8, 8193), np.uint8))[1].tobytes(), "8193x8 px"),
+        ("tiny.pgm", cv2.imencode(".pgm", np.zeros((10, 10), np.uint8))[1].tobytes(), "smaller than"),
+    ],
+)
+def test_a_bad_sample_file_is_one_line_and_exit_2(tmp_path, name, content, says):
+    path = tmp_path / name
+    path.write_bytes(content)
+    line, out = _assert_usage_error(["trial", "--sample", str(path), "--max-iter", "2"])
+    assert says in line and "--sample" in line and not out
+
+
+def test_a_missing_sample_a_folder_and_bad_sizes_are_refused(tmp_path):
+    for argv in (
+        ["trial", "--sample", str(tmp_path / "nope.png")],
+        ["trial", "--sample", str(tmp_path)],
+        ["trial", "--sample-seed", "-1"],
+        ["trial", "--sample-seed", "1", "--sample", str(tmp_path / "nope.png")],
+        ["trial", "--sample-size", "10"],
+        ["trial", "--sample-size", "0.5,5"],
+        ["trial", "--sample-size", "10,nan"],
+        ["trial", "--sample-size", "30,5"],
+    ):
+        _assert_usage_error(argv)
+
+
+def test_a_file_over_the_byte_bound_is_refused_before_it_is_read(tmp_path, monkeypatch):
+    import core.hardware.sample_file as sample_file
+
+    monkeypatch.setattr(sample_file, "MAX_SAMPLE_BYTES", 1000)
+    path = tmp_path / "it.png"
+    cv2.imwrite(str(path), _texture())
+    line, _ = _assert_usage_error(["trial", "--sample", str(path)])
+    assert "at most 1000" in line
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    head=st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"P5", b"P2", b"II*\x00", b"MM\x00*"]),
+    body=st.binary(max_size=200),
+)
+def test_any_damaged_file_is_one_line_never_a_traceback(tmp_path, head, body):
+    path = tmp_path / "x.png"
+    path.write_bytes(head + body)
+    _assert_usage_error(["trial", "--sample", str(path), "--max-iter", "1"])
