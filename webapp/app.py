@@ -108,6 +108,9 @@ class Presenter:
         # While servoing, only motions one could see are sent (see AppSettings.scene_hz). Once
         # the trial pauses or stops the exact state is shown.
         exact = not snap.running
+        if snap.die_version != self._shown.setdefault("die_version", 0):
+            self._shown["die_version"] = snap.die_version
+            self.scene.show_die(self.lab.statics)
         pose = np.asarray(snap.pose)
         shown = self._shown.get("pose")
         if shown is None or (exact and not np.array_equal(pose, shown)) or self._visible_motion(pose, shown):

@@ -171,12 +171,7 @@ class LabScene:
             point_size=style.joint_size_m,
             point_shape="circle",
         )
-        sc.add_mesh_trimesh(
-            "/stage/platform/die",
-            die_mesh(statics.die),
-            position=tuple(statics.T_PD[:3, 3]),
-            wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]),
-        )
+        self._add_die(statics)
         self._add_microscope()
         self._add_target(statics)
         self.trajectory = sc.add_line_segments(
@@ -188,6 +183,42 @@ class LabScene:
             visible=False,
         )
         self._shown_traj_len = -1
+
+    def _add_die(self, statics: LabStatics) -> None:
+        """The die's textured mesh on the platform (a node of the same name replaces it)."""
+        self.server.scene.add_mesh_trimesh(
+            "/stage/platform/die",
+            die_mesh(statics.die),
+            position=tuple(statics.T_PD[:3, 3]),
+            wxyz=wxyz_from_matrix(statics.T_PD[:3, :3]),
+        )
+
+    def _add_ghost(self, statics: LabStatics) -> None:
+        """The die's ghost at the target, outlined."""
+        sc, style, spec = self.server.scene, self.style, statics.die.spec
+        # A little larger than the die, so its faces never sit in the die's (no z-fighting once
+        # the die reaches it), and outlined, so its edges show against the die's texture.
+        size = np.array([spec.width_m, spec.height_m, spec.thickness_m]) + 2 * style.ghost_clearance_m
+        sc.add_box(
+            "/target/turn/ghost",
+            color=style.ghost_color,
+            dimensions=tuple(size),
+            position=(0.0, 0.0, -spec.thickness_m / 2),
+            opacity=style.ghost_opacity,
+        )
+        sc.add_line_segments(
+            "/target/turn/outline",
+            points=box_edges(-size / 2 - (0, 0, spec.thickness_m / 2), size / 2 - (0, 0, spec.thickness_m / 2)),
+            colors=style.ghost_color,
+            thickness=style.ghost_outline_px,
+            thickness_units="screen",
+        )
+
+    def show_die(self, statics: LabStatics) -> None:
+        """A new die (the user's sample): its mesh and the target's ghost redrawn at its size."""
+        self.statics = statics
+        self._add_die(statics)
+        self._add_ghost(statics)
 
     def _add_target(self, statics: LabStatics) -> None:
         """Two gizmos that drag the desired pose, with the die's ghost at the target.
@@ -218,23 +249,7 @@ class LabScene:
             depth_test=False,
             wxyz=wxyz_from_matrix(T[:3, :3]),
         )
-        # A little larger than the die, so its faces never sit in the die's (no z-fighting once
-        # the die reaches it), and outlined, so its edges show against the die's texture.
-        size = np.array([spec.width_m, spec.height_m, spec.thickness_m]) + 2 * style.ghost_clearance_m
-        sc.add_box(
-            "/target/turn/ghost",
-            color=style.ghost_color,
-            dimensions=tuple(size),
-            position=(0.0, 0.0, -spec.thickness_m / 2),
-            opacity=style.ghost_opacity,
-        )
-        sc.add_line_segments(
-            "/target/turn/outline",
-            points=box_edges(-size / 2 - (0, 0, spec.thickness_m / 2), size / 2 - (0, 0, spec.thickness_m / 2)),
-            colors=style.ghost_color,
-            thickness=style.ghost_outline_px,
-            thickness_units="screen",
-        )
+        self._add_ghost(statics)
         self.target_label = sc.add_label(  # drawn over everything: the ghost may lie inside the stage
             "/target/turn/label", "target", position=(0.0, 0.0, spec.thickness_m), anchor="bottom-left"
         )

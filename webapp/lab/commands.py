@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from numpy.typing import NDArray
+
 from core.servo.config import TrialConfig
 from core.servo.laws import LAWS
 
@@ -128,6 +130,17 @@ class LoadConfig:
     config: TrialConfig
 
 
+@dataclass(frozen=True, eq=False)
+class LoadSample:
+    """A new die under the microscope: the user's grey image (checked by
+    :func:`core.hardware.sample_file.sample_image`) on a die of ``size_m`` (width, height, metres).
+    The runner is rebuilt on it and the trial re-armed."""
+
+    image: NDArray
+    size_m: tuple[float, float]
+    name: str
+
+
 Command = (
     Start
     | Pause
@@ -147,6 +160,7 @@ Command = (
     | SetNoise
     | SetSpeed
     | LoadConfig
+    | LoadSample
 )
 
 

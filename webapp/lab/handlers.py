@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from core.hardware.sample_file import sample_die
 from core.studies.scenarios import SCENARIOS
 from webapp.lab import commands as c
 from webapp.lab.model import LabModel
@@ -152,6 +153,14 @@ def _load_config(m: LabModel, cmd: c.LoadConfig) -> None:
     m.notices.post("Configuration loaded", f"{cmd.config.scenario.name} · {cmd.config.method}: press Start")
 
 
+def _load_sample(m: LabModel, cmd: c.LoadSample) -> None:
+    """Rebuild the runner on the user's die (ValueError for a bad size: the current die is kept)."""
+    die = sample_die(cmd.size_m, cmd.image)
+    m.change_die(die)
+    w, h = (1e3 * v for v in cmd.size_m)
+    m.notices.post("Sample loaded", f"{cmd.name} on a {w:g} x {h:g} mm die: press Start")
+
+
 def _clear_light_steps(m: LabModel, cmd: c.ClearLightSteps) -> None:
     m.lighting.schedule = ()
 
@@ -175,4 +184,5 @@ _HANDLERS: dict[type, Callable[[LabModel, Any], None]] = {
     c.ScheduleLightStep: _schedule_light_step,
     c.ClearLightSteps: _clear_light_steps,
     c.LoadConfig: _load_config,
+    c.LoadSample: _load_sample,
 }

@@ -57,6 +57,8 @@ class LabModel:
         self.trial_id = 0
         self.desired_version = 0
         self.desired_origin = "reset"
+        self.die_version = 0
+        """Bumped when the die changes (the scene redraws its mesh)."""
         self.sweep: tuple[NDArray, NDArray] | None = None
         self.busy: str | None = None
         self._version = 0
@@ -94,6 +96,20 @@ class LabModel:
         self.lighting.bump()
         self.pace.clear()
         self._record_times = []
+
+    def change_die(self, die: Die) -> None:
+        """A new die under the microscope: the trial re-armed (kept among the past trials), then a
+        runner on ``die`` with the same configuration and light schedule; the G-vs-z curve is dropped."""
+        runner = ServoRunner(self.config, die)  # raises before anything changes
+        self.reset(self.config)
+        self.runner = runner
+        self.statics = LabStatics.of(runner)
+        version = self.lighting.version
+        self.lighting = Lighting(runner, self.lighting.schedule)
+        self.lighting.version = version + 1
+        self.sweep = None
+        self.die_version += 1
+        self.show_start_frame()
 
     def target_moved(self, origin: str) -> None:
         """Tell the widgets the desired pose changed; ``origin`` says what moved it."""
@@ -202,4 +218,5 @@ class LabModel:
             final_error=self._final_error,
             past_trials=self.past_trials.all(),
             commands_applied=self.commands_applied,
+            die_version=self.die_version,
         )

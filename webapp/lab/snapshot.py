@@ -108,3 +108,5 @@ class LabSnapshot:
     """The last trials that ran, newest first, for download."""
     commands_applied: int = 0
     """How many posted commands were applied when this snapshot was made (:meth:`LabState.post`)."""
+    die_version: int = 0
+    """Bumped when the user's sample replaced the die (:attr:`LabState.statics` then holds the new one)."""

@@ -21,7 +21,7 @@ from webapp.lab.commands import Command
 from webapp.lab.handlers import apply
 from webapp.lab.model import LabModel
 from webapp.lab.settings import LabSettings
-from webapp.lab.snapshot import LabSnapshot
+from webapp.lab.snapshot import LabSnapshot, LabStatics
 
 
 class _Stop:
@@ -34,7 +34,6 @@ class LabState:
     def __init__(self, settings: LabSettings = LabSettings(), die: Die | None = None):
         self.settings = settings
         self._model = LabModel(settings, die)
-        self.statics = self._model.statics
         self._last_publish = -math.inf
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._posted = 0
@@ -56,6 +55,12 @@ class LabState:
         if self._started and self._thread.is_alive():
             self._commands.put(_Stop())
             self._thread.join(timeout)
+
+    @property
+    def statics(self) -> LabStatics:
+        """What does not change during a trial: the stage, the camera and the die (the user's sample
+        may replace it, bumping the snapshots' ``die_version``)."""
+        return self._model.statics
 
     @property
     def alive(self) -> bool:

@@ -13,6 +13,7 @@ from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
 from webapp.panels.config_file import ConfigFile
 from webapp.panels.images import images_png
+from webapp.panels.sample_file import SampleFile
 from webapp.panels.widgets import Widgets
 
 NONE_YET = "none yet"
@@ -32,6 +33,7 @@ class Downloads:
             self.download_past = gui.add_button("Download past trial", icon=viser.Icon.DOWNLOAD, disabled=True)
             widgets.on_click(self.download_past, self._send_past, in_order=False)
             self.config_file = ConfigFile(gui, widgets, lab, self._send)
+            self.sample_file = SampleFile(gui, widgets)
             folder = lab.settings.records_dir
             self.records_note = gui.add_markdown(
                 f"Every trial is also saved as it runs, in `{folder}` on the server (one CSV and one JSON per trial)."

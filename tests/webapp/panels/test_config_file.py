@@ -15,8 +15,11 @@ from webapp.panels.config_file import MAX_CONFIG_BYTES, config_from_file, config
 
 
 def upload(panels, name: str, content: bytes) -> None:
+    upload_to(panels.config_file.load_config, name, content)
+
+
+def upload_to(handle, name: str, content: bytes) -> None:
     """What viser does when a browser's upload completes: set the value, call the callbacks."""
-    handle = panels.config_file.load_config
     handle._impl.value = UploadedFile(name, content)
     for cb in handle._impl.update_cb:
         out = cb(GuiEvent(client=None, client_id=None, target=handle))

@@ -1,0 +1,85 @@
+"""The user's sample uploaded in the lab: accepted onto a die of the typed size (the runner rebuilt,
+the trial re-armed, the scene's die redrawn), refused with one notification otherwise."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX
+from tests.webapp.panels.test_config_file import upload_to
+from webapp.panels.sample_file import die_size_m, sample_command
+
+
+def _png(rows: int = 96, cols: int = 160) -> bytes:
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur((rng.random((rows, cols, 3)) * 255).astype(np.uint8), (0, 0), 2)
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+@pytest.mark.parametrize("text, size", [("10, 5", (10e-3, 5e-3)), ("6x4", (6e-3, 4e-3)), ("1,20", (1e-3, 20e-3))])
+def test_die_sizes_in_mm(text, size):
+    assert die_size_m(text) == pytest.approx(size)
+
+
+@pytest.mark.parametrize("text", ["", "10", "10,5,1", "0.5,5", "10,21", "nan,5", "inf,5", "a,b", "-3,5"])
+def test_bad_die_sizes_are_one_line(text):
+    with pytest.raises(ValueError, match="give W, H in mm") as e:
+        die_size_m(text)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "content, why",
+    [
+        (b"GIF89a" + b"\0" * 100, "not a PNG, PGM or TIFF"),
+        (b"\x89PNG\r\n\x1a\n" + b"\0" * 60, "not a readable"),
+        (cv2.imencode(".png", np.zeros((MAX_SAMPLE_PX + 1, 8), np.uint8))[1].tobytes(), "8x8193 px"),
+        (b"P5" + b" " * (MAX_SAMPLE_BYTES + 1), "bytes"),
+    ],
+)
+def test_bad_files_are_refused_in_one_line(content, why):
+    with pytest.raises(ValueError, match=why) as e:
+        sample_command("f.png", content, "10, 5")
+    assert "\n" not in str(e.value)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"P5", b"II*\x00"]), st.binary(max_size=300))
+def test_any_bytes_give_a_command_or_one_line(head, body):
+    try:
+        sample_command("f.png", head + body, "10, 5")
+    except ValueError as exc:
+        assert "\n" not in str(exc)
+
+
+def test_a_bad_upload_is_one_notification_and_changes_nothing(app, gui, panels, notes, capfd):
+    before = gui.settle()
+    upload_to(panels.sample_file.load_sample, "notes.png", b"just text\n")
+    gui.set(panels.sample_file.die_size, "100, 5")
+    upload_to(panels.sample_file.load_sample, "it.png", _png())
+    gui.set(panels.sample_file.die_size, "10, 5")
+    s = gui.settle()
+    assert s.die_version == before.die_version and s.trial_id == before.trial_id
+    assert app.lab.statics.die is app.scene.statics.die
+    assert [t for t, _, _ in notes] == ["Sample refused", "Sample refused"]
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_an_upload_puts_the_image_on_a_die_of_the_typed_size(app, gui, panels):
+    before = gui.settle()
+    old_die = app.lab.statics.die
+    gui.set(panels.sample_file.die_size, "6, 4")
+    upload_to(panels.sample_file.load_sample, "chip.png", _png())
+    s = gui.settle()
+    die = app.lab.statics.die
+    assert die is not old_die and (die.spec.width_m, die.spec.height_m) == pytest.approx((6e-3, 4e-3))
+    assert s.die_version == before.die_version + 1 and s.trial_id == before.trial_id + 1 and s.iteration == 0
+    assert s.notices[-1].title == "Sample loaded" and "6 x 4 mm" in s.notices[-1].body
+    assert app.scene.statics.die is die  # the presenter redrew the scene's die
+    assert s.live_image is not None and not np.array_equal(s.desired_image, before.desired_image)
+    gui.click(panels.step_button)
+    assert gui.settle().iteration == 1  # the rebuilt runner servoes
