@@ -99,7 +99,12 @@ def add_sample_options(parser: argparse.ArgumentParser) -> None:
         help=f"the die's texture from a PNG, PGM or TIFF (grey, or colour made grey; at most "
         f"{MAX_SAMPLE_PX}x{MAX_SAMPLE_PX} px and {MAX_SAMPLE_BYTES // 2**20} MiB), seen from above",
     )
-    which.add_argument("--sample-seed", type=SEED, default=None, help="seed of the procedural die texture (default 0)")
+    which.add_argument(
+        "--sample-seed",
+        type=SEED,
+        default=None,
+        help=f"seed of the procedural die texture (default 0) [{SEED.range_text}]",
+    )  # a group's add_argument is argparse's own: the range is written here
     parser.add_argument(
         "--sample-size",
         type=sample_size,

@@ -331,6 +331,7 @@ def _add_serve_parser(sub) -> None:
         help="another web origin (e.g. http://lab.example:8000) whose pages may drive the lab; "
         "the page's own origin always may (repeatable)",
     )
+    add_sample_options(w)
 
 
 def trial_config(args: argparse.Namespace):
@@ -531,7 +532,8 @@ def cmd_serve(args) -> int:
         for path in mark_interrupted(folder):
             print(f"hvslab: {path.name}: a trial a stopped server left running, marked interrupted", file=sys.stderr)
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
-    serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin))
+    die = sample_die(args)
+    serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin), die=die)
     return 0
 
 

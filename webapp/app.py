@@ -20,6 +20,7 @@ import numpy as np
 import viser
 from threadpoolctl import threadpool_limits
 
+from core.hardware.sample import Die
 from webapp.access import AccessPolicy, guarded_server
 from webapp.lab.commands import SetDesiredPose
 from webapp.lab.settings import LabSettings
@@ -161,11 +162,12 @@ class App:
         self.close()
 
 
-def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) -> App:
-    """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner)."""
+def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings(), die: Die | None = None) -> App:
+    """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner);
+    ``die``: the user's sample (default: the procedural die)."""
     if settings.blas_threads is not None:
         threadpool_limits(limits=settings.blas_threads, user_api="blas")
-    lab = LabState(settings.lab)
+    lab = LabState(settings.lab, die)
     scene = LabScene(server, lab.statics, settings.style)
     panels = LabPanels(server, lab, settings.layout)
 
@@ -196,6 +198,7 @@ def serve(
     port: int = 8080,
     settings: AppSettings = AppSettings(),
     allowed_origins: tuple[str, ...] = (),
+    die: Die | None = None,
 ) -> None:
     """Serve the lab until Ctrl-C (or SIGTERM), then shut everything down.
 
@@ -218,7 +221,7 @@ def serve(
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        app = build_app(server, settings)
+        app = build_app(server, settings, die)
         actual = server.get_port()
         if port and actual != port:
             print(f"hvslab: port {port} is busy; using {actual}", file=sys.stderr, flush=True)

@@ -92,3 +92,19 @@ def test_any_damaged_file_is_one_line_never_a_traceback(tmp_path, head, body):
     path = tmp_path / "x.png"
     path.write_bytes(head + body)
     _assert_usage_error(["trial", "--sample", str(path), "--max-iter", "1"])
+
+
+def test_serve_puts_the_sample_under_the_lab_microscope(tmp_path, monkeypatch):
+    import webapp.app
+
+    path = tmp_path / "it.png"
+    cv2.imwrite(str(path), _texture())
+    seen = []
+    monkeypatch.setattr(webapp.app, "serve", lambda **kw: seen.append(kw["die"]))
+    rc, _, err = _run(["serve", "--no-records", "--port=0", "--sample", str(path), "--sample-size", "6,4"])
+    assert rc == 0, err
+    assert (seen[0].spec.width_m, seen[0].spec.height_m) == pytest.approx((6e-3, 4e-3))
+    assert _run(["serve", "--no-records", "--port=0"])[0] == 0
+    assert seen[-1] is None  # no sample option: the lab keeps its procedural die
+    path.write_text("not an image")
+    _assert_usage_error(["serve", "--no-records", "--sample", str(path)])

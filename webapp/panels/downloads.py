@@ -33,7 +33,7 @@ class Downloads:
             self.download_past = gui.add_button("Download past trial", icon=viser.Icon.DOWNLOAD, disabled=True)
             widgets.on_click(self.download_past, self._send_past, in_order=False)
             self.config_file = ConfigFile(gui, widgets, lab, self._send)
-            self.sample_file = SampleFile(gui, widgets)
+            self.sample_file = SampleFile(gui, widgets, lab.statics.die.spec)
             folder = lab.settings.records_dir
             self.records_note = gui.add_markdown(
                 f"Every trial is also saved as it runs, in `{folder}` on the server (one CSV and one JSON per trial)."

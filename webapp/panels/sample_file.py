@@ -8,6 +8,7 @@ import math
 
 import viser
 
+from core.hardware.sample import DieSpec
 from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX, sample_image
 from webapp.lab import commands as c
 from webapp.panels import notifications
@@ -39,10 +40,12 @@ def sample_command(name: str, content: bytes, size_text: str) -> c.LoadSample:
 class SampleFile:
     """The die size (mm) and an upload button that puts the user's image on the die."""
 
-    def __init__(self, gui: viser.GuiApi, widgets: Widgets):
+    def __init__(self, gui: viser.GuiApi, widgets: Widgets, spec: DieSpec):
         self._widgets = widgets
         self.die_size = gui.add_text(
-            "Die size W, H (mm)", initial_value="10, 5", hint="The uploaded die's width and height, in mm"
+            "Die size W, H (mm)",
+            initial_value=f"{spec.width_m * 1e3:g}, {spec.height_m * 1e3:g}",
+            hint="The uploaded die's width and height, in mm",
         )
         self.load_sample = gui.add_upload_button(
             "Load die image",
