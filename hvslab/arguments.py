@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -69,12 +70,20 @@ SAMPLE_SIDE_MM = Number(1.0, 20.0)
 """A die side in mm: the view is 3.3 mm wide; 20 mm is 8000 texels of 2.5 µm."""
 
 
-def sample_file(text: str):
+@dataclass(frozen=True, eq=False)
+class SampleImage:
+    """``--sample IMAGE`` read: the file's path (for the commands reports record) and its grey image."""
+
+    path: str
+    image: Any
+
+
+def sample_file(text: str) -> SampleImage:
     """``--sample IMAGE``: the grey image of a PNG, PGM or TIFF (checked by content, size and pixels)."""
     from core.hardware.sample_file import read_sample_image
 
     try:
-        return read_sample_image(text)
+        return SampleImage(text, read_sample_image(text))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -118,6 +127,25 @@ def sample_die(args: argparse.Namespace):
     """The die the sample options describe, or None for the default die."""
     from core.hardware.sample_file import sample_die as die
 
-    if args.sample is None and args.sample_seed is None and args.sample_size is None:
+    image, seed, size = _sample_options(args)
+    if image is None and seed is None and size is None:
         return None
-    return die(args.sample_size or (10e-3, 5e-3), args.sample, args.sample_seed or 0)
+    return die(size or (10e-3, 5e-3), None if image is None else image.image, seed or 0)
+
+
+def sample_options_text(args: argparse.Namespace) -> str:
+    """The sample options given, as command-line text (empty for the default die)."""
+    image, seed, size = _sample_options(args)
+    parts = []
+    if image is not None:
+        parts.append(f"--sample {image.path}")
+    if seed is not None:
+        parts.append(f"--sample-seed {seed}")
+    if size is not None:
+        parts.append(f"--sample-size {size[0] * 1e3:g},{size[1] * 1e3:g}")
+    return " ".join(parts)
+
+
+def _sample_options(args: argparse.Namespace) -> tuple[SampleImage | None, int | None, tuple[float, float] | None]:
+    """(--sample, --sample-seed, --sample-size), None where not given (or not an option of the command)."""
+    return getattr(args, "sample", None), getattr(args, "sample_seed", None), getattr(args, "sample_size", None)

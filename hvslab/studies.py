@@ -48,7 +48,18 @@ from core.studies.sweep import (
     run_sweep,
     summarize,
 )
-from hvslab.arguments import DEFOCUS_GAIN, MAX_ITERATIONS, SEED, WORKERS, Number, WholeNumber
+from hvslab.arguments import (
+    DEFOCUS_GAIN,
+    MAX_ITERATIONS,
+    SEED,
+    WORKERS,
+    Number,
+    UsageError,
+    WholeNumber,
+    add_sample_options,
+    sample_die,
+    sample_options_text,
+)
 from hvslab.outputs import RULE, check_files, check_folder
 
 MAX_STARTS = 10_000
@@ -97,10 +108,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     check_folder(args.out, "--out")
     t0 = time.perf_counter()
     command = None
+    die, sample = sample_die(args), sample_options_text(args)
     if args.update_docs is not None:
+        if die is not None:
+            raise UsageError(f"--update-docs writes the paper's results: not with {sample.split()[0]}")
         docs_paths(args.update_docs)
         command = command_line(args.out, args.seed, args.quick) + " --update-docs"
-    results = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress, command=command)
+    elif die is not None:
+        command = f"{command_line(args.out, args.seed, args.quick)} {sample}"
+    results = reproduce(
+        args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress, command=command, die=die
+    )
     for c in results["claims"]:
         print(f"[{'ok' if c['holds'] else 'FAIL'}] {c['where']}: {c['claim']} -- {c['evidence']}")
     print(f"wrote {len(FIGURES)} figures, report.md and results.json to {args.out} in {time.perf_counter() - t0:.0f} s")
@@ -136,6 +154,7 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
         "docs/results.md and docs/results.json under ROOT (default: the current directory)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sample_options(p)
     p.set_defaults(func=cmd_reproduce)
     return p
 

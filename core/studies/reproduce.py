@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.hardware.sample import Die, procedural_die
 from core.hardware.stage import AXES
 from core.records import REPRODUCIBLE_FIELDS, write_records
 from core.servo.config import TrialConfig
@@ -731,22 +732,32 @@ def _write_records_csv(path: Path, t: TrialResult) -> None:
 # -- driver ---------------------------------------------------------------------------------
 
 
-def reproduce(
-    out_dir: Path | str, seed: int = 0, quick: bool = False, progress: bool = True, command: str | None = None
-) -> dict:
-    """Run every experiment of Section IV, write the figures, report.md and results.json."""
-    from tqdm import tqdm
-
-    from core.hardware.sample import procedural_die
-
+def _output_folder(out_dir: Path | str, seed: int) -> Path:
+    """The output folder, its ``runs/`` made; a bad seed or ``--out`` is one ValueError line."""
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a whole number >= 0, not {seed!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def reproduce(
+    out_dir: Path | str,
+    seed: int = 0,
+    quick: bool = False,
+    progress: bool = True,
+    command: str | None = None,
+    die: Die | None = None,
+) -> dict:
+    """Run every experiment of Section IV, write the figures, report.md and results.json
+    (on ``die``, the user's sample, instead of the procedural die if given)."""
+    from tqdm import tqdm
+
+    out = _output_folder(out_dir, seed)
     runs = plan(seed, quick)
-    die = procedural_die()
+    die = die if die is not None else procedural_die()
     bar = tqdm(total=1 + len(runs), desc="reproduce", unit="run", disable=not progress, file=sys.stderr)
     try:
         bar.set_postfix_str("Fig. 3 z sweep")

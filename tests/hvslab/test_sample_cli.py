@@ -108,3 +108,28 @@ def test_serve_puts_the_sample_under_the_lab_microscope(tmp_path, monkeypatch):
     assert seen[-1] is None  # no sample option: the lab keeps its procedural die
     path.write_text("not an image")
     _assert_usage_error(["serve", "--no-records", "--sample", str(path)])
+
+
+def test_reproduce_runs_on_the_sample_and_records_it_in_the_command(tmp_path, monkeypatch):
+    import hvslab.studies
+
+    path = tmp_path / "it.png"
+    cv2.imwrite(str(path), _texture())
+    seen = []
+
+    def fake_reproduce(out, **kw):
+        seen.append(kw)
+        return {"claims": []}
+
+    monkeypatch.setattr(hvslab.studies, "reproduce", fake_reproduce)
+    out = tmp_path / "rep"
+    rc, _, err = _run(["reproduce", "--out", str(out), "--sample", str(path), "--sample-size", "8,4"])
+    assert rc == 0, err
+    assert seen[0]["die"].spec.width_m == pytest.approx(8e-3)
+    assert seen[0]["command"].endswith(f"--sample {path} --sample-size 8,4")
+    assert _run(["reproduce", "--out", str(out)])[0] == 0
+    assert seen[-1]["die"] is None and seen[-1]["command"] is None
+    line, _ = _assert_usage_error(
+        ["reproduce", "--out", str(out), "--sample-seed", "3", "--update-docs", str(tmp_path)]
+    )
+    assert "--update-docs" in line and "--sample-seed" in line
