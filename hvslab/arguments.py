@@ -96,18 +96,14 @@ def sample_size(text: str) -> tuple[float, float]:
     return SAMPLE_SIDE_MM(parts[0].strip()) * 1e-3, SAMPLE_SIDE_MM(parts[1].strip()) * 1e-3
 
 
-def add_sample_options(parser: argparse.ArgumentParser) -> None:
-    """``--sample IMAGE`` or ``--sample-seed N``, and ``--sample-size W,H``: the die under the microscope."""
+def add_sample_options(parser: argparse.ArgumentParser, image: bool = True) -> None:
+    """``--sample IMAGE`` or ``--sample-seed N``, and ``--sample-size W,H``: the die under the microscope
+    (without ``--sample`` when not ``image``: a sweep's workers build the procedural die from its spec)."""
     from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX
 
     which = parser.add_mutually_exclusive_group()
-    which.add_argument(
-        "--sample",
-        type=sample_file,
-        metavar="IMAGE",
-        help=f"the die's texture from a PNG, PGM or TIFF (grey, or colour made grey; at most "
-        f"{MAX_SAMPLE_PX}x{MAX_SAMPLE_PX} px and {MAX_SAMPLE_BYTES // 2**20} MiB), seen from above",
-    )
+    if image:
+        _add_sample_image_option(which, MAX_SAMPLE_PX, MAX_SAMPLE_BYTES)
     which.add_argument(
         "--sample-seed",
         type=SEED,
@@ -121,6 +117,25 @@ def add_sample_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"the die's width and height in mm (default 10,5: the paper's chip) [each {SAMPLE_SIDE_MM.range_text}]",
     )
+
+
+def _add_sample_image_option(group, max_px: int, max_bytes: int) -> None:
+    group.add_argument(
+        "--sample",
+        type=sample_file,
+        metavar="IMAGE",
+        help=f"the die's texture from a PNG, PGM or TIFF (grey, or colour made grey; at most "
+        f"{max_px}x{max_px} px and {max_bytes // 2**20} MiB), seen from above",
+    )
+
+
+def sample_spec(args: argparse.Namespace):
+    """The procedural die's DieSpec the sample options describe (the default die without them)."""
+    from core.hardware.sample import DieSpec
+
+    _, seed, size = _sample_options(args)
+    width, height = size or (DieSpec.width_m, DieSpec.height_m)
+    return DieSpec(width_m=width, height_m=height, seed=seed or 0)
 
 
 def sample_die(args: argparse.Namespace):

@@ -59,6 +59,7 @@ from hvslab.arguments import (
     add_sample_options,
     sample_die,
     sample_options_text,
+    sample_spec,
 )
 from hvslab.outputs import RULE, check_files, check_folder
 
@@ -175,7 +176,7 @@ def _check_study_outputs(out: Path, *companions: Path) -> None:
 def cmd_sweep(args: argparse.Namespace) -> int:
     _check_study_outputs(args.out, *companion_paths(args.out))
     boxes = [parse_box(b) for b in args.box] if args.box else default_boxes()
-    specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter)
+    specs = make_specs(args.n, boxes, args.methods, seed=args.seed, max_iterations=args.max_iter, die=sample_spec(args))
     print(f"{len(specs)} trials: {args.n} starts per box x {len(args.methods)} method(s); boxes:", file=sys.stderr)
     for b in boxes:
         print(f"  {b.name}: {b.describe()}", file=sys.stderr)
@@ -269,6 +270,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         help=f"... and rotation error within this (default {SUCCESS_DEG:g}°)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sample_options(p, image=False)
     p.set_defaults(func=cmd_sweep)
     return p
 

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from core.hardware.sample import DieSpec
 from tests.hvslab.test_cli import _assert_usage_error, _run
 
 
@@ -133,3 +134,22 @@ def test_reproduce_runs_on_the_sample_and_records_it_in_the_command(tmp_path, mo
         ["reproduce", "--out", str(out), "--sample-seed", "3", "--update-docs", str(tmp_path)]
     )
     assert "--update-docs" in line and "--sample-seed" in line
+
+
+def test_sweep_runs_on_the_procedural_die_of_the_sample_options(tmp_path, monkeypatch):
+    import hvslab.studies
+
+    seen = []
+
+    def fake_run_sweep(specs, out, **kw):
+        seen.append(specs)
+        raise KeyboardInterrupt  # stop before any trial (main reports it): only the specs matter here
+
+    monkeypatch.setattr(hvslab.studies, "run_sweep", fake_run_sweep)
+    out = tmp_path / "sweep.parquet"
+    _run(["sweep", "--n", "1", "--out", str(out), "--sample-seed", "5", "--sample-size", "12,6"])
+    die = seen[0][0].die
+    assert (die.seed, die.width_m, die.height_m) == (5, pytest.approx(12e-3), pytest.approx(6e-3))
+    _run(["sweep", "--n", "1", "--out", str(out)])
+    assert seen[-1][0].die == DieSpec()  # the default die: earlier sweeps' spec hashes still resume
+    _assert_usage_error(["sweep", "--n", "1", "--out", str(out), "--sample", "x.png"])  # image: not on sweep
