@@ -1,4 +1,4 @@
-"""Real-browser regressions of issue 19 (items 1-5, 8) and the configuration file of issue 16:
+"""Real-browser regressions of issue 19 (items 1-5, 8, 11) and the configuration file of issue 16:
 typed numbers, controls that show the lab's state, the final error, current images, past
 trials, readable plots. Same launch helpers and skip rules as :mod:`tests.webapp.test_browser`.
 """
@@ -320,3 +320,28 @@ def test_no_tooltip_covers_the_run_buttons(lab_app, page):
                     r["x"] < b["x"] + b["width"] and b["x"] < r["x"] + r["width"]
                     and r["y"] < b["y"] + b["height"] and b["y"] < r["y"] + r["height"]
                 ), f"the {label} tooltip covers a run button"
+
+
+def test_the_users_sample_is_uploaded_onto_a_die_of_the_typed_size(lab_app, page, tmp_path):
+    """Issue 19 item 11: a text file named .png is refused with one notification; a PNG becomes the die."""
+    _, app = lab_app
+    app.lab.post(Pause())
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image\n")
+    good = tmp_path / "chip.png"
+    rng = np.random.default_rng(3)
+    cv2.imwrite(str(good), cv2.GaussianBlur((rng.random((120, 200)) * 255).astype(np.uint8), (0, 0), 2))
+    before, old_die = app.lab.snapshot(), app.lab.statics.die
+    type_slowly(page, "Die size W, H (mm)", "12, 6", then="Tab")  # larger: any start that fills the view still does
+    close_notifications(page)
+    for path in (bad, good):
+        with page.expect_file_chooser() as chooser:
+            click(page, "Load die image")
+        chooser.value.set_files(str(path))
+        if path is bad:
+            wait_until(lambda: toasts(page) == ["Sample refused"], what="one refusal")
+    s = app.lab.wait_for(lambda s: s.die_version == before.die_version + 1, 30)
+    die = app.lab.statics.die
+    assert s.trial_id == before.trial_id + 1 and die is not old_die and die.spec.width_m == 12e-3
+    wait_until(lambda: app.scene.statics.die is app.lab.statics.die, what="the scene's die to be redrawn")
+    shot(page, "sample-uploaded")

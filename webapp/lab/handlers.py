@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from core.hardware.sample_file import sample_die
+from core.hardware.stage import UnreachablePose
 from core.studies.scenarios import SCENARIOS
 from webapp.lab import commands as c
 from webapp.lab.model import LabModel
@@ -155,9 +156,11 @@ def _load_config(m: LabModel, cmd: c.LoadConfig) -> None:
 
 def _load_sample(m: LabModel, cmd: c.LoadSample) -> None:
     """Rebuild the runner on the user's die (ValueError for a bad size: the current die is kept)."""
-    die = sample_die(cmd.size_m, cmd.image)
-    m.change_die(die)
     w, h = (1e3 * v for v in cmd.size_m)
+    try:
+        m.change_die(sample_die(cmd.size_m, cmd.image))
+    except UnreachablePose as exc:  # the trial's start pose needs a die that fills the view
+        raise ValueError(f"{cmd.name} on a {w:g} x {h:g} mm die: {exc}") from None
     m.notices.post("Sample loaded", f"{cmd.name} on a {w:g} x {h:g} mm die: press Start")
 
 

@@ -69,6 +69,15 @@ def test_a_bad_upload_is_one_notification_and_changes_nothing(app, gui, panels, 
     assert "Traceback" not in capfd.readouterr().err
 
 
+def test_a_die_too_small_for_the_start_pose_is_refused_and_the_die_kept(app, gui, panels):
+    before, die = gui.settle(), app.lab.statics.die
+    gui.set(panels.sample_file.die_size, "1, 1")
+    upload_to(panels.sample_file.load_sample, "chip.png", _png())
+    s = gui.settle()
+    assert app.lab.statics.die is die and s.die_version == before.die_version and s.trial_id == before.trial_id
+    assert s.notices[-1].title == "Refused" and s.notices[-1].body.startswith("chip.png on a 1 x 1 mm die: ")
+
+
 def test_an_upload_puts_the_image_on_a_die_of_the_typed_size(app, gui, panels):
     before = gui.settle()
     old_die = app.lab.statics.die
