@@ -257,6 +257,17 @@ def test_past_trials_stay_downloadable_without_records_on_disk(lab_app, page):
     assert d.value.suggested_filename == past.input_value() and len(lines) == 4
 
 
+def upload_bad_then_good(page: Page, button: str, bad: Path, good: Path, refusal: str) -> None:
+    """Upload ``bad`` through the button (one ``refusal`` notification), then ``good``."""
+    close_notifications(page)
+    for path in (bad, good):
+        with page.expect_file_chooser() as chooser:
+            click(page, button)
+        chooser.value.set_files(str(path))
+        if path is bad:
+            wait_until(lambda: toasts(page) == [refusal], what="one refusal")
+
+
 def test_the_configuration_saves_and_loads_as_toml(lab_app, page, tmp_path):
     """Issue 16 item 6: the lab saves and loads the TOML file a trial is configured by."""
     _, app = lab_app
@@ -271,13 +282,7 @@ def test_the_configuration_saves_and_loads_as_toml(lab_app, page, tmp_path):
     bad.write_text("[law]\nmethod = 'magic'\n")
     good = tmp_path / "good.toml"
     good.write_text(text)
-    close_notifications(page)
-    for path in (bad, good):
-        with page.expect_file_chooser() as chooser:
-            click(page, "Load configuration (TOML)")
-        chooser.value.set_files(str(path))
-        if path is bad:
-            wait_until(lambda: toasts(page) == ["Configuration refused"], what="one refusal")
+    upload_bad_then_good(page, "Load configuration (TOML)", bad, good, "Configuration refused")
     s = app.lab.wait_for(lambda s: s.gains.lam == 20.0, 20)
     assert s.config == saved.updated(light_steps=())
     wait_until(lambda: box(page, "λ").input_value() == "20", what="λ to show the loaded gain")
@@ -333,13 +338,7 @@ def test_the_users_sample_is_uploaded_onto_a_die_of_the_typed_size(lab_app, page
     cv2.imwrite(str(good), cv2.GaussianBlur((rng.random((120, 200)) * 255).astype(np.uint8), (0, 0), 2))
     before, old_die = app.lab.snapshot(), app.lab.statics.die
     type_slowly(page, "Die size W, H (mm)", "12, 6", then="Tab")  # larger: any start that fills the view still does
-    close_notifications(page)
-    for path in (bad, good):
-        with page.expect_file_chooser() as chooser:
-            click(page, "Load die image")
-        chooser.value.set_files(str(path))
-        if path is bad:
-            wait_until(lambda: toasts(page) == ["Sample refused"], what="one refusal")
+    upload_bad_then_good(page, "Load die image", bad, good, "Sample refused")
     s = app.lab.wait_for(lambda s: s.die_version == before.die_version + 1, 30)
     die = app.lab.statics.die
     assert s.trial_id == before.trial_id + 1 and die is not old_die and die.spec.width_m == 12e-3
