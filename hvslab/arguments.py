@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -63,3 +64,103 @@ WORKERS = WholeNumber(0, 256)
 
 class UsageError(Exception):
     """A bad argument or an impossible request: reported as one line, exit code 2."""
+
+
+SAMPLE_SIDE_MM = Number(1.0, 20.0)
+"""A die side in mm: the view is 3.3 mm wide; 20 mm is 8000 texels of 2.5 µm."""
+
+
+@dataclass(frozen=True, eq=False)
+class SampleImage:
+    """``--sample IMAGE`` read: the file's path (for the commands reports record) and its grey image."""
+
+    path: str
+    image: Any
+
+
+def sample_file(text: str) -> SampleImage:
+    """``--sample IMAGE``: the grey image of a PNG, PGM or TIFF (checked by content, size and pixels)."""
+    from core.hardware.sample_file import read_sample_image
+
+    try:
+        return SampleImage(text, read_sample_image(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def sample_size(text: str) -> tuple[float, float]:
+    """``--sample-size W,H`` in mm, as (width, height) in metres."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is not W,H (two sides in mm)")
+    return SAMPLE_SIDE_MM(parts[0].strip()) * 1e-3, SAMPLE_SIDE_MM(parts[1].strip()) * 1e-3
+
+
+def add_sample_options(parser: argparse.ArgumentParser, image: bool = True) -> None:
+    """``--sample IMAGE`` or ``--sample-seed N``, and ``--sample-size W,H``: the die under the microscope
+    (without ``--sample`` when not ``image``: a sweep's workers build the procedural die from its spec)."""
+    from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX
+
+    which = parser.add_mutually_exclusive_group()
+    if image:
+        _add_sample_image_option(which, MAX_SAMPLE_PX, MAX_SAMPLE_BYTES)
+    which.add_argument(
+        "--sample-seed",
+        type=SEED,
+        default=None,
+        help=f"seed of the procedural die texture (default 0) [{SEED.range_text}]",
+    )  # a group's add_argument is argparse's own: the range is written here
+    parser.add_argument(
+        "--sample-size",
+        type=sample_size,
+        metavar="W,H",
+        default=None,
+        help=f"the die's width and height in mm (default 10,5: the paper's chip) [each {SAMPLE_SIDE_MM.range_text}]",
+    )
+
+
+def _add_sample_image_option(group, max_px: int, max_bytes: int) -> None:
+    group.add_argument(
+        "--sample",
+        type=sample_file,
+        metavar="IMAGE",
+        help=f"the die's texture from a PNG, PGM or TIFF (grey, or colour made grey; at most "
+        f"{max_px}x{max_px} px and {max_bytes // 2**20} MiB), seen from above",
+    )
+
+
+def sample_spec(args: argparse.Namespace):
+    """The procedural die's DieSpec the sample options describe (the default die without them)."""
+    from core.hardware.sample import DieSpec
+
+    _, seed, size = _sample_options(args)
+    width, height = size or (DieSpec.width_m, DieSpec.height_m)
+    return DieSpec(width_m=width, height_m=height, seed=seed or 0)
+
+
+def sample_die(args: argparse.Namespace):
+    """The die the sample options describe, or None for the default die."""
+    from core.hardware.sample_file import sample_die as die
+
+    image, seed, size = _sample_options(args)
+    if image is None and seed is None and size is None:
+        return None
+    return die(size or (10e-3, 5e-3), None if image is None else image.image, seed or 0)
+
+
+def sample_options_text(args: argparse.Namespace) -> str:
+    """The sample options given, as command-line text (empty for the default die)."""
+    image, seed, size = _sample_options(args)
+    parts = []
+    if image is not None:
+        parts.append(f"--sample {image.path}")
+    if seed is not None:
+        parts.append(f"--sample-seed {seed}")
+    if size is not None:
+        parts.append(f"--sample-size {size[0] * 1e3:g},{size[1] * 1e3:g}")
+    return " ".join(parts)
+
+
+def _sample_options(args: argparse.Namespace) -> tuple[SampleImage | None, int | None, tuple[float, float] | None]:
+    """(--sample, --sample-seed, --sample-size), None where not given (or not an option of the command)."""
+    return getattr(args, "sample", None), getattr(args, "sample_seed", None), getattr(args, "sample_size", None)

@@ -29,6 +29,8 @@ from hvslab.arguments import (
     Number,
     UsageError,
     WholeNumber,
+    add_sample_options,
+    sample_die,
 )
 from hvslab.outputs import RULE, check_file, check_folder, make_parent
 
@@ -198,6 +200,7 @@ def _add_trial_parser(sub) -> None:
     t.add_argument("--noise", type=NOISE, default=None, help="sensor noise scale (1 = data sheet, 0 = off; default 1)")
     t.add_argument("--seed", type=SEED, default=None, help="sensor-noise seed (default 0)")
     t.add_argument("--max-iter", type=MAX_ITERATIONS, default=None, help="iteration cap (default: the scenario's)")
+    add_sample_options(t)
     _add_trial_law_and_output_options(t)
 
 
@@ -328,6 +331,7 @@ def _add_serve_parser(sub) -> None:
         help="another web origin (e.g. http://lab.example:8000) whose pages may drive the lab; "
         "the page's own origin always may (repeatable)",
     )
+    add_sample_options(w)
 
 
 def trial_config(args: argparse.Namespace):
@@ -386,7 +390,7 @@ def cmd_trial(args) -> int:
     config = trial_config(args)
     if args.save_config is not None:
         config.save(make_parent(args.save_config))
-    runner = ServoRunner(config)
+    runner = ServoRunner(config, die=sample_die(args))
     try:
         for rec in runner.run():
             if not args.json:
@@ -528,7 +532,8 @@ def cmd_serve(args) -> int:
         for path in mark_interrupted(folder):
             print(f"hvslab: {path.name}: a trial a stopped server left running, marked interrupted", file=sys.stderr)
         settings = replace(settings, lab=replace(settings.lab, records_dir=str(folder)))
-    serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin))
+    die = sample_die(args)
+    serve(host=args.host, port=args.port, settings=settings, allowed_origins=tuple(args.allow_origin), die=die)
     return 0
 
 

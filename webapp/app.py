@@ -20,6 +20,7 @@ import numpy as np
 import viser
 from threadpoolctl import threadpool_limits
 
+from core.hardware.sample import Die
 from webapp.access import AccessPolicy, guarded_server
 from webapp.lab.commands import SetDesiredPose
 from webapp.lab.settings import LabSettings
@@ -108,6 +109,9 @@ class Presenter:
         # While servoing, only motions one could see are sent (see AppSettings.scene_hz). Once
         # the trial pauses or stops the exact state is shown.
         exact = not snap.running
+        if snap.die_version != self._shown.setdefault("die_version", 0):
+            self._shown["die_version"] = snap.die_version
+            self.scene.show_die(self.lab.statics)
         pose = np.asarray(snap.pose)
         shown = self._shown.get("pose")
         if shown is None or (exact and not np.array_equal(pose, shown)) or self._visible_motion(pose, shown):
@@ -158,11 +162,12 @@ class App:
         self.close()
 
 
-def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings()) -> App:
-    """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner)."""
+def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings(), die: Die | None = None) -> App:
+    """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner);
+    ``die``: the user's sample (default: the procedural die)."""
     if settings.blas_threads is not None:
         threadpool_limits(limits=settings.blas_threads, user_api="blas")
-    lab = LabState(settings.lab)
+    lab = LabState(settings.lab, die)
     scene = LabScene(server, lab.statics, settings.style)
     panels = LabPanels(server, lab, settings.layout)
 
@@ -193,6 +198,7 @@ def serve(
     port: int = 8080,
     settings: AppSettings = AppSettings(),
     allowed_origins: tuple[str, ...] = (),
+    die: Die | None = None,
 ) -> None:
     """Serve the lab until Ctrl-C (or SIGTERM), then shut everything down.
 
@@ -215,7 +221,7 @@ def serve(
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        app = build_app(server, settings)
+        app = build_app(server, settings, die)
         actual = server.get_port()
         if port and actual != port:
             print(f"hvslab: port {port} is busy; using {actual}", file=sys.stderr, flush=True)
