@@ -152,7 +152,7 @@ class ServoRunner:
         self.loop = ServoLoop(
             StageCamera(m, self.stage),
             self.stage,
-            ideal_calibration(m),
+            calibration,  # replaced by the focused one at teaching (_teach_here)
             config.law,
             config.stop,
             config.max_iterations,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import cv2
 import numpy as np
@@ -104,17 +103,11 @@ class MicroscopeConfig:
     seed: int = 0
 
 
-class Camera(Protocol):
-    """What the servo needs from a camera (a real Basler driver could implement this)."""
-
-    width: int
-    height: int
-
-    def grab(self) -> NDArray[np.uint8]: ...
-
-
-class Illuminator(Protocol):
-    light_level: float
+def photon_noise_std(grey, grey_per_e: float, read_noise_e: float, scale: float = 1.0):
+    """Temporal noise std (grey levels) at a mean grey level by photon transfer (EMVA 1288: shot
+    noise plus read noise), with the 8-bit quantisation's 1/12 grey^2; ``scale`` 0 is noiseless."""
+    temporal = scale**2 * (np.maximum(grey, 0) * grey_per_e + (read_noise_e * grey_per_e) ** 2)
+    return np.sqrt(temporal + 1.0 / 12.0)
 
 
 NOISE_BANK_SIZE = 1 << 23
@@ -172,8 +165,8 @@ def prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
 class SimulatedMicroscope:
     """Renders the die carried by the stage: pose in, 8-bit grey image out.
 
-    Implements :class:`Camera` (through :meth:`grab`, given a pose source) and
-    :class:`Illuminator`. It knows nothing of control. ``pivot_m`` is the stage's pivot
+    :class:`StageCamera` makes it a :class:`core.servo.devices.Camera`; its ``light_level`` is
+    the scene's light. It knows nothing of control. ``pivot_m`` is the stage's pivot
     (m, in F), by default the top face of the paper's 0.5 mm die.
     """
 
@@ -452,8 +445,7 @@ class SimulatedMicroscope:
     def noise_std_grey(self, grey: NDArray) -> NDArray:
         """Expected noise std (grey levels) at a mean grey level: photon transfer plus 8-bit quantisation."""
         s = self.config.sensor
-        temporal = self.noise_scale**2 * (np.maximum(grey, 0) * s.grey_per_e + (s.read_noise_e * s.grey_per_e) ** 2)
-        return np.sqrt(temporal + 1.0 / 12.0)
+        return photon_noise_std(grey, s.grey_per_e, s.read_noise_e, self.noise_scale)
 
     def reseed(self, seed: int) -> None:
         """Restart the per-frame noise draws (which part of the noise bank, which sign) from ``seed``."""
@@ -461,7 +453,7 @@ class SimulatedMicroscope:
 
 
 class StageCamera:
-    """Adapter: a :class:`Camera` whose image follows a stage's reported pose."""
+    """Adapter: a :class:`core.servo.devices.Camera` whose image follows a stage's reported pose."""
 
     def __init__(self, microscope: SimulatedMicroscope, stage):
         self.microscope, self.stage = microscope, stage

@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -363,34 +362,8 @@ class HexapodGeometry:
         return sum(self.reachable(np.array(c), limits)[0] for c in corners) / len(corners)
 
 
-@runtime_checkable
-class Stage(Protocol):
-    """What a 6-DoF positioning stage driver offers (a real SmarPod driver could implement it)."""
-
-    @property
-    def limits(self) -> StageLimits:
-        """Travel limits, resolution and speeds."""
-        ...
-
-    @property
-    def pivot(self) -> Array:
-        """Pivot point c (3,), metres, in F."""
-        ...
-
-    def pose(self) -> Array:
-        """Current pose (6,), metres and radians."""
-        ...
-
-    def move_to(self, q: ArrayLike) -> float:
-        """Blocking move to pose q; returns its duration (s).
-
-        Raises UnreachablePose (and does not move) if q is unreachable.
-        """
-        ...
-
-
 class SimulatedHexapod:
-    """Deterministic kinematic simulation of the hexapod, implementing :class:`Stage`."""
+    """Deterministic kinematic simulation of the hexapod, implementing :class:`core.servo.devices.Stage`."""
 
     def __init__(self, geometry: HexapodGeometry | None = None, limits: StageLimits | None = None) -> None:
         self._geometry = HexapodGeometry() if geometry is None else geometry

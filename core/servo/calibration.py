@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.camera_model import PinholeCamera
-from core.geometry import platform_transform
+from core.geometry import invert, platform_transform
+from core.hardware.microscope import photon_noise_std
 from core.servo.features import Intrinsics
 
 Array = NDArray[np.float64]
@@ -28,14 +29,9 @@ class SensorNoise:
     scale: float = 1.0
     """1 = the data sheet's noise, 0 = noiseless frames."""
 
-    def std_grey(self, grey: float) -> float:
-        """Noise std (grey levels) at a mean grey level, with the 8-bit quantisation's 1/12."""
-        temporal = self.scale**2 * (np.maximum(grey, 0) * self.grey_per_e + (self.read_noise_e * self.grey_per_e) ** 2)
-        return np.sqrt(temporal + 1.0 / 12.0)
-
     def variance(self, grey: float) -> float:
-        """Noise variance (grey^2) at a mean grey level."""
-        return float(self.std_grey(np.float64(grey)) ** 2)
+        """Noise variance (grey^2) at a mean grey level (:func:`photon_noise_std` squared)."""
+        return float(photon_noise_std(np.float64(grey), self.grey_per_e, self.read_noise_e, self.scale) ** 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,10 +62,7 @@ class Calibration:
 
     @property
     def T_Fc(self) -> Array:
-        R, t = self.T_cF[:3, :3], self.T_cF[:3, 3]
-        out = np.eye(4)
-        out[:3, :3], out[:3, 3] = R.T, -R.T @ t
-        return out
+        return invert(self.T_cF)
 
     def with_noise_scale(self, scale: float) -> Calibration:
         return replace(self, noise=replace(self.noise, scale=float(scale)))

@@ -274,9 +274,7 @@ class ServoLoop:
             z,
             self.photometric.reference_version,
             lambda: self._residual_ratio(f.eI),
-            self.history.z_m(),
-            self.history.G(),
-            self.history.epochs,
+            self.history,
         )
         if v is not None and v.refine:
             self.set_gains(self.gains)

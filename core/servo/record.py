@@ -114,9 +114,13 @@ class TrialHistory:
         self.records.append(record)
         self.epochs.append(epoch)
 
-    def z_m(self) -> list[float]:
-        """The stage's reported z per iteration (m)."""
-        return [r.pose[2] for r in self.records]
+    def z_m(self, last: int | None = None) -> list[float]:
+        """The stage's reported z per iteration (m), of the ``last`` iterations if given."""
+        return [r.pose[2] for r in self._tail(last)]
 
-    def G(self) -> list[float]:
-        return [r.G_per_pixel for r in self.records]
+    def G(self, last: int | None = None) -> list[float]:
+        """G per pixel per iteration (eq. 17), of the ``last`` iterations if given."""
+        return [r.G_per_pixel for r in self._tail(last)]
+
+    def _tail(self, last: int | None) -> list[IterationRecord]:
+        return self.records if last is None else self.records[-last:]

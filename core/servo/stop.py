@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.hardware.stage import AXES
+from core.servo.record import TrialHistory
 from core.units import POSE_UNITS, UM
 
 QUANTISATION_VARIANCE_GREY2 = 1.0 / 12.0
@@ -106,9 +107,6 @@ class Verdict:
     """Axes the law held (failed the observability gate) when the steps settled."""
 
 
-GO_ON = Verdict()
-
-
 @dataclass(frozen=True)
 class ZStatus:
     """What the z strategy says of z for the stop test (the hybrid's focus-peak fit)."""
@@ -159,13 +157,13 @@ class StopPolicy:
         if z is not None:
             within[2] = z.converged
         self.unsettled = [(int(i), float(recent.mean(axis=0)[i])) for i in np.flatnonzero(~within)]
-        self._full = len(recent) == rule.window
         return within
 
     def settled(self, within: np.ndarray, iteration: int) -> Verdict | None:
         """Refine, or None when the window is not settled; raises nothing."""
         rule = self.rule
-        if not (self._full and np.all(within) and iteration >= rule.min_iterations):
+        full = len(self.remaining) >= rule.window
+        if not (full and np.all(within) and iteration >= rule.min_iterations):
             return None
         if self.refining_since is None and rule.refine_iterations > 0:
             self.refining_since = iteration
@@ -273,9 +271,7 @@ def verdict(
     z: ZStatus | None,
     reference_version: int,
     ratio: Callable[[], float],
-    z_m: list[float],
-    G: list[float],
-    epochs: list[int],
+    history: TrialHistory,
 ) -> Verdict | None:
     """Converged, stalled or diverged (with the reason), refine (the window first settled), or None.
 
@@ -310,5 +306,6 @@ def verdict(
         )
     if policy.diverging(eI, reference_version):
         return Verdict(reason=f"diverged: the intensity error grew above {rule.divergence_ratio:g}x its minimum")
-    drift = defocus_drift(rule, z_m, G, epochs)
+    n = rule.drift_window  # the drift test reads only its window of the history
+    drift = defocus_drift(rule, history.z_m(n), history.G(n), history.epochs[-n:])
     return Verdict(reason=f"diverged: {drift}") if drift else None

@@ -108,9 +108,8 @@ def teach(
         peak.scale_slope_per_m = 0.0 if frames is None else scale_slope(gradient, frames, step)
         if law.defocus_aware and law.focus_wobble:
             photometric.set_wobble_source(mean_frame(camera, law.desired_frames), gradient.m)
-    reference = Reference(q, image, photometric, gradient, peak, target_blur, view_centre, point_P, 0.0)
-    reference.focus_height_offset_m = focus_point_height(q, pivot, point_P) - float(q[2])
-    return reference
+    offset = focus_point_height(q, pivot, point_P) - float(q[2])
+    return Reference(q, image, photometric, gradient, peak, target_blur, view_centre, point_P, offset)
 
 
 def z_step_frames(

@@ -15,10 +15,10 @@ from core.hardware.stage import (
     AXES,
     HexapodGeometry,
     SimulatedHexapod,
-    Stage,
     StageLimits,
     UnreachablePose,
 )
+from core.servo.devices import Stage
 
 LIMITS = StageLimits()
 GEOMETRY = HexapodGeometry()
