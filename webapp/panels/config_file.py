@@ -11,7 +11,6 @@ from core.servo.config import TrialConfig
 from webapp.lab import commands as c
 from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
-from webapp.panels import notifications
 from webapp.panels.widgets import Widgets
 
 MAX_CONFIG_BYTES = 64 * 1024
@@ -41,7 +40,7 @@ class ConfigFile:
     """Save the trial's configuration as TOML, or load one (refused with one notification)."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, lab: LabState, send: Callable[[object, str, bytes], None]):
-        self._widgets, self._lab, self._send_file = widgets, lab, send
+        self._lab, self._send_file = lab, send
         self.save_config = gui.add_button("Save configuration (TOML)", icon=viser.Icon.FILE_DOWNLOAD)
         widgets.on_click(self.save_config, self._send, in_order=False)
         self.load_config = gui.add_upload_button(
@@ -50,21 +49,14 @@ class ConfigFile:
             mime_type=".toml",
             hint="A file saved here or by hvslab trial --save-config; re-arms the trial",
         )
-        self.load_config.on_upload(widgets.guard(self._load))
+        widgets.upload(
+            self.load_config,
+            lambda name, content: c.LoadConfig(config_from_file(name, content)),
+            "Configuration refused",
+        )
 
     def _send(self, event) -> None:
         snap = self._lab.snapshot()
         self._send_file(
             event, f"hvslab-trial{snap.trial_id}-{snap.config.scenario.name}.toml", config_toml(snap).encode()
         )
-
-    def _load(self, event) -> None:
-        upload = event.target.value
-        if not upload.name and not upload.content:
-            return
-        try:
-            config = config_from_file(upload.name or "the file", upload.content)
-        except ValueError as exc:
-            notifications.notify(self._widgets.server, event.client, "Configuration refused", str(exc), "warning")
-            return
-        self._widgets.post(c.LoadConfig(config))

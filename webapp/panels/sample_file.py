@@ -11,7 +11,6 @@ import viser
 from core.hardware.sample import DieSpec
 from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX, sample_image
 from webapp.lab import commands as c
-from webapp.panels import notifications
 from webapp.panels.widgets import Widgets
 
 DIE_SIDE_MM = (1.0, 20.0)
@@ -41,7 +40,6 @@ class SampleFile:
     """The die size (mm) and an upload button that puts the user's image on the die."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, spec: DieSpec):
-        self._widgets = widgets
         self.die_size = gui.add_text(
             "Die size W, H (mm)",
             initial_value=f"{spec.width_m * 1e3:g}, {spec.height_m * 1e3:g}",
@@ -54,15 +52,8 @@ class SampleFile:
             hint=f"PNG, PGM or TIFF, at most {MAX_SAMPLE_PX}x{MAX_SAMPLE_PX} px and {MAX_SAMPLE_BYTES // 2**20} MiB, "
             "seen from above; replaces the die and re-arms the trial",
         )
-        self.load_sample.on_upload(widgets.guard(self._load))
-
-    def _load(self, event) -> None:
-        upload = event.target.value
-        if not upload.name and not upload.content:
-            return
-        try:
-            command = sample_command(upload.name or "the file", upload.content, self.die_size.value)
-        except ValueError as exc:
-            notifications.notify(self._widgets.server, event.client, "Sample refused", str(exc), "warning")
-            return
-        self._widgets.post(command)
+        widgets.upload(
+            self.load_sample,
+            lambda name, content: sample_command(name, content, self.die_size.value),
+            "Sample refused",
+        )

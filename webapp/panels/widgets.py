@@ -133,6 +133,23 @@ class Widgets:
     def on_click(self, h, fn: Callable[[Any], None], in_order: bool = True) -> None:
         h.on_click(self.guard(fn, in_order))
 
+    def upload(self, h, command: Callable[[str, bytes], Command], refused: str) -> None:
+        """An upload button whose file (name, bytes) makes a command; a ValueError from
+        ``command`` is one notification titled ``refused`` and nothing is posted."""
+
+        def uploaded(event) -> None:
+            upload = event.target.value
+            if not upload.name and not upload.content:
+                return
+            try:
+                cmd = command(upload.name or "the file", upload.content)
+            except ValueError as exc:
+                notifications.notify(self.server, event.client, refused, str(exc), "warning")
+                return
+            self.post(cmd)
+
+        h.on_upload(self.guard(uploaded))
+
     def push(self, h, value: Any) -> None:
         """Set a widget from the server side without its callback acting on it."""
         if h.value == value:
