@@ -44,6 +44,8 @@ class Host(Protocol):
     def post(self, command: Command | None, owner: object = None) -> None: ...
     def settled(self, owner: object, snap: LabSnapshot) -> bool: ...
 
+    def in_flight(self, h) -> bool: ...
+
 
 def number_text(value: float) -> str:
     """How a box shows a value the lab set: up to 8 significant digits, no float noise."""
@@ -161,8 +163,9 @@ class NumberBox:
 
     # -- following the lab (presenter thread) -----------------------------------------------------
     def show(self, value: float, snap: LabSnapshot) -> None:
-        """Show the lab's ``value`` unless the user is typing or the lab has not yet applied what was typed."""
-        if self.pending or not self._widgets.settled(self, snap):
+        """Show the lab's ``value`` unless the user is typing (or a keystroke is on its way to the
+        box's callback) or the lab has not yet applied what was typed."""
+        if self.pending or self._widgets.in_flight(self.handle) or not self._widgets.settled(self, snap):
             return
         x, _ = parsed_number(self.handle.value, -math.inf, math.inf)
         self.in_force = float(value)

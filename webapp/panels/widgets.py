@@ -48,6 +48,8 @@ class Widgets:
         self._echo: dict[int, Any] = {}
         self._last_good: dict[int, Any] = {}
         self._tickets: dict[int, int] = {}
+        self._seen: dict[int, Any] = {}
+        """Per handle, the value its callback last saw or the server last wrote."""
         self._boxes: list[NumberBox] = []
 
     def post(self, command: Command | None, owner: object = None) -> None:
@@ -64,8 +66,13 @@ class Widgets:
     def follow(self, h, value: Any, snap: LabSnapshot) -> None:
         """Show the lab's ``value`` in a dropdown or checkbox, unless a change made there is still
         on its way to the lab (a refused one is then undone here)."""
-        if self.settled(h, snap) and h.value != value:
+        if self.settled(h, snap) and not self.in_flight(h) and h.value != value:
             self.push(h, value)
+
+    def in_flight(self, h) -> bool:
+        """True while a change of ``h`` has not reached its callback yet: the handle holds a value
+        the callback has not seen (viser sets the value, then schedules the callback)."""
+        return id(h) in self._seen and h.value != self._seen[id(h)]
 
     def button(self, h: viser.GuiButtonHandle, command: Callable[[], Command]) -> None:
         """Post ``command()`` on each click."""
@@ -128,7 +135,13 @@ class Widgets:
         self.on_update(h, changed)
 
     def on_update(self, h, fn: Callable[[Any], None]) -> None:
-        h.on_update(self.guard(fn))
+        self._seen[id(h)] = h.value
+
+        def seen(event) -> None:
+            self._seen[id(event.target)] = event.target.value
+            fn(event)
+
+        h.on_update(self.guard(seen))
 
     def on_click(self, h, fn: Callable[[Any], None], in_order: bool = True) -> None:
         h.on_click(self.guard(fn, in_order))
@@ -156,6 +169,7 @@ class Widgets:
             return
         self._echo[id(h)] = value
         self._last_good[id(h)] = value
+        self._seen[id(h)] = value
         h.value = value
 
     def is_echo(self, h, value: Any) -> bool:
