@@ -36,6 +36,7 @@ import threading
 import time
 import zlib
 from pathlib import Path
+from typing import Any
 
 import psutil
 
@@ -66,7 +67,7 @@ PAGE_COUNTERS_JS = """() => {
     gl.clear = (bits) => { c.frames3d++; clear(bits); };
   }
   for (const [name, el] of Object.entries(boxes)) {
-    const k = c[name] = {loads: 0, srcs: 0, log: []};
+    const k = c[name] = {loads: 0, srcs: 0, log: [], srclog: []};
     el.addEventListener('load', (e) => {
       if (e.target.tagName !== 'IMG') return;
       k.loads++;
@@ -74,13 +75,58 @@ PAGE_COUNTERS_JS = """() => {
       k.log.push(entry); if (k.log.length > 300) k.log.shift();
       if (c.hashing) fetch(e.target.src).then(r => r.arrayBuffer()).then(b => { entry.h = crc(b); }).catch(() => {});
     }, true);
-    new MutationObserver((ms) => { for (const m of ms) if (m.attributeName === 'src') k.srcs++; })
+    new MutationObserver((ms) => { for (const m of ms) if (m.attributeName === 'src') {
+        k.srcs++; k.srclog.push(performance.timeOrigin + performance.now());
+        if (k.srclog.length > 300) k.srclog.shift(); } })
       .observe(el, {subtree: true, attributes: true, attributeFilter: ['src']});
   }
   document.addEventListener('keydown', (e) => {
     if (e.key === 'Enter') c.enter.push(performance.timeOrigin + performance.now()); }, true);
   return true;
 }"""
+
+WORKER_BATCHES_JS = """(() => {
+  // Before viser's client starts: when the page's main thread gets each batch of messages from viser's
+  // websocket worker (which decodes them and paces them to the server's timing), and which GUI
+  // handles' image bytes (uuid, length) it carries.
+  const W = window.Worker, log = window.__hvslabBatches = [];
+  window.Worker = function (...args) {
+    const w = new W(...args);
+    w.addEventListener('message', (e) => {
+      const ms = e.data && e.data.messages;
+      if (!ms) return;
+      const images = ms.filter(m => m.type === 'GuiUpdateMessage' && m.updates && m.updates._data)
+        .map(m => [m.uuid, m.updates._data.byteLength]);
+      if (!images.length) return;
+      log.push([performance.timeOrigin + performance.now(), images]);
+      if (log.length > 2000) log.shift();
+    });
+    return w;
+  };
+  window.Worker.prototype = W.prototype;
+})()"""
+
+
+class SocketLog:
+    """When (epoch s) the server wrote each large websocket frame, by instrumenting websockets'
+    ``ServerConnection.send`` (what viser's message producer calls) while the benchmark runs."""
+
+    def __init__(self, min_bytes: int = 20_000):
+        from websockets.asyncio.server import ServerConnection
+
+        self.sent: list[float] = []
+        self._cls, self._orig = ServerConnection, ServerConnection.send
+        orig, log = self._orig, self.sent
+
+        async def send(conn, message, *args, **kwargs):
+            if isinstance(message, bytes | bytearray) and len(message) >= min_bytes:
+                log.append(time.time())
+            return await orig(conn, message, *args, **kwargs)
+
+        ServerConnection.send = send  # type: ignore[method-assign,assignment]
+
+    def close(self) -> None:
+        self._cls.send = self._orig  # type: ignore[method-assign]
 
 
 def cpu_ticks() -> tuple[int, int]:
@@ -138,6 +184,9 @@ class PushLog:
         self.live = 0
         self.error_version: dict[int, int] = {}
         self.desired_pushed: list[float] = []
+        self.desired_bytes: list[int] = []
+        """The JPEG length of each I* pushed (to find its batch in the page)."""
+        self.desired_uuid = panel.desired_view._impl.uuid
         self._panel = panel
         show = panel.show
 
@@ -148,6 +197,7 @@ class PushLog:
                 self.live += 1
             if panel.desired_view._data is not desired:
                 self.desired_pushed.append(time.time())
+                self.desired_bytes.append(len(panel.desired_view._data))
             if panel.error_view._data is not err and self.hashing:
                 self.error_version[zlib.crc32(panel.error_view._data)] = snap.desired_version
 
@@ -161,10 +211,10 @@ MAIN_THREAD_METRICS = ("TaskDuration", "ScriptDuration", "LayoutDuration", "Reca
 
 @dataclasses.dataclass
 class Browser:
-    ctx: object
-    page: object
+    ctx: Any
+    page: Any
     proc: psutil.Process
-    cdp: object
+    cdp: Any
 
     def counters(self) -> dict:
         c = self.page.evaluate(
@@ -185,6 +235,7 @@ def open_browser(pw, url: str) -> Browser:
         args=CHROMIUM_ARGS,
         viewport={"width": 1400, "height": 900},
     )
+    ctx.add_init_script(WORKER_BATCHES_JS)
     new = [p for p in psutil.Process().children(recursive=True) if p.pid not in before and "chrom" in p.name()]
     roots = [p for p in new if p.ppid() not in {q.pid for q in new}]
     page = ctx.pages[0] if ctx.pages else ctx.new_page()
@@ -244,9 +295,29 @@ def measure_window(app, browsers: list[Browser], pushes: PushLog, seconds: float
     }
 
 
-def commit_latencies(app, page, pushes: PushLog, edits: int) -> list[dict]:
+def desired_stages(page_state: dict, batches: list, pushes: PushLog, sockets: SocketLog, enter: float) -> dict:
+    """Where the new I*'s time goes after Enter (ms, epoch clocks of one machine): the server's
+    push, its websocket frame, the page's main thread getting it from viser's worker, the <img>'s
+    new src (viser's image widget sets it in an effect, after a render) and its ``load``."""
+
+    def first(times, after):
+        return next((t for t in times if t >= after), None)
+
+    out: dict[str, float | None] = {}
+    k = next((i for i, t in enumerate(pushes.desired_pushed) if 1e3 * t >= enter), None)
+    push = None if k is None else 1e3 * pushes.desired_pushed[k]
+    sent = None if push is None else first((1e3 * t for t in sockets.sent), push)
+    size = None if k is None else pushes.desired_bytes[k]
+    batch = next((t for t, imgs in batches if t >= enter and [pushes.desired_uuid, size] in imgs), None)
+    src = first(page_state["desired"]["srclog"], enter)
+    for name, t in (("desired_sent_ms", sent), ("desired_batch_ms", batch), ("desired_src_ms", src)):
+        out[name] = None if t is None else t - enter
+    return out
+
+
+def commit_latencies(app, page, pushes: PushLog, sockets: SocketLog, edits: int) -> list[dict]:
     """Type a new x target, press Enter, and time (page clock) the first new I* and the first
-    I - I* against it the page loaded."""
+    I - I* against it the page loaded, with the I*'s stages (:func:`desired_stages`)."""
     from webapp.panels.controls import axis_label
 
     label = axis_label(0)
@@ -294,11 +365,13 @@ def commit_latencies(app, page, pushes: PushLog, edits: int) -> list[dict]:
             if desired is not None and error is not None:
                 server = next((1e3 * t - enter for t in committed if 1e3 * t >= enter), None)
                 pushed = next((1e3 * t - enter for t in pushes.desired_pushed if 1e3 * t >= enter), None)
+                batches = page.evaluate("window.__hvslabBatches")
                 result = {
                     "desired_ms": desired - enter,
                     "error_ms": error - enter,
                     "committed_ms": server,
                     "desired_pushed_ms": pushed,
+                    **desired_stages(c, batches, pushes, sockets, enter),
                 }
         out.append(result or {"desired_ms": None, "error_ms": None})
         time.sleep(0.4)
@@ -331,6 +404,7 @@ def run(n_browsers: int, seconds: float, edits: int, overrides: dict, windows: t
     style = SceneStyle(**{k: v for k, v in overrides.items() if k in STYLE_OVERRIDES})
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     app = None
+    sockets = SocketLog()
     load_before = os.getloadavg()[0]
     steal0, total0 = cpu_ticks()
     try:
@@ -356,7 +430,7 @@ def run(n_browsers: int, seconds: float, edits: int, overrides: dict, windows: t
                 lab.post(SetSpeed(25.0))
                 time.sleep(0.5)
                 capped = measure_window(app, browsers, pushes, seconds) if "capped" in windows else None
-                latencies = commit_latencies(app, browsers[0].page, pushes, edits)
+                latencies = commit_latencies(app, browsers[0].page, pushes, sockets, edits)
             finally:
                 for b in browsers:
                     b.ctx.close()
@@ -378,6 +452,7 @@ def run(n_browsers: int, seconds: float, edits: int, overrides: dict, windows: t
         if app is not None:
             app.close()
         server.stop()
+        sockets.close()
 
 
 def describe(name: str, w: dict) -> list[str]:
@@ -446,6 +521,10 @@ def main(argv: list[str] | None = None) -> int:
         for name, key in (
             ("the server applied the box", "committed_ms"),
             ("the server pushed I*", "desired_pushed_ms"),
+            ("its websocket frame was sent", "desired_sent_ms"),
+            ("the page got it from viser's websocket worker", "desired_batch_ms"),
+            ("viser's image widget set the <img>'s src", "desired_src_ms"),
+            ("the <img> loaded it (shown)", "desired_ms"),
         ):
             got = [x[key] for x in lat if x.get(key) is not None]
             if got:
