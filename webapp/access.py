@@ -7,8 +7,10 @@ it to listen. :func:`guarded_server` wraps that one call for the time of the con
 lock, restored at once) and adds two of websockets' documented ``serve`` arguments:
 ``process_request``, the handshake hook, runs :meth:`AccessPolicy.refusal` before viser's own (which
 serves the page), and ``max_size`` replaces viser's 50 MB. A refused handshake gets HTTP 403 before
-viser sees the client, so a refused page never reaches the lab. A logging filter on websockets'
-"websockets.server" logger turns its traceback for a client's unreadable message into one line.
+viser sees the client, so a refused page never reaches the lab; a websocket that does not offer
+viser's subprotocol is refused too (viser would let it in, then close it with two unthrottled lines
+on stdout). A logging filter on websockets' "websockets.server" logger turns its traceback for a
+client's unreadable message into one line.
 """
 
 from __future__ import annotations
@@ -51,6 +53,18 @@ def _hostname(host_header: str) -> str:
         return ""
 
 
+VISER_PROTOCOL = f"viser-v{viser.__version__}"
+"""The websocket subprotocol viser's page offers. viser closes any other connection itself, with
+two unthrottled lines on stdout each: :meth:`AccessPolicy.refusal` refuses them first."""
+
+
+def _protocol_refusal(request: Request) -> str | None:
+    offered = {p.strip() for value in request.headers.get_all("Sec-WebSocket-Protocol") for p in value.split(",")}
+    if VISER_PROTOCOL in offered:
+        return None
+    return f"websocket without the {VISER_PROTOCOL} subprotocol (not this lab's page)"
+
+
 @dataclass(frozen=True)
 class AccessPolicy:
     """What a handshake must show. The page's own origin is the one its Host header names."""
@@ -80,13 +94,11 @@ class AccessPolicy:
             return "no valid access token (open the URL hvslab serve printed, with its ?token=)"
         if headers.get("Upgrade", "").lower() != "websocket":
             return None
-        origin = headers.get("Origin")
-        if origin is None:  # not a browser: every browser sends Origin on a websocket handshake
-            return None
+        origin = headers.get("Origin")  # None: not a browser (every browser sends it on a websocket)
         own = {f"http://{host}".lower(), f"https://{host}".lower()}
-        if _origin(origin) in own or _origin(origin) in self.allowed_origins:
-            return None
-        return f"Origin {origin!r} may not drive the lab (hvslab serve --allow-origin ORIGIN allows it)"
+        if origin is not None and _origin(origin) not in own and _origin(origin) not in self.allowed_origins:
+            return f"Origin {origin!r} may not drive the lab (hvslab serve --allow-origin ORIGIN allows it)"
+        return _protocol_refusal(request)
 
     def token_in_query(self, request: Request) -> bool:
         values = parse_qs(urlsplit(request.path).query).get("token", [])

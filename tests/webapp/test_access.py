@@ -73,8 +73,13 @@ def test_another_origin_and_a_rebound_host_are_refused(lab):
         assert await refused(lab.open(origin="http://evil.example")) == 403
         assert await refused(lab.open(origin="null")) == 403
         # DNS rebinding: evil.example resolves to 127.0.0.1, so its page's origin matches the Host.
-        rebound = connect(f"ws://evil.example:{lab.port}", host="127.0.0.1", port=lab.port, subprotocols=PROTOCOL,
-                          origin=f"http://evil.example:{lab.port}")
+        rebound = connect(
+            f"ws://evil.example:{lab.port}",
+            host="127.0.0.1",
+            port=lab.port,
+            subprotocols=PROTOCOL,
+            origin=f"http://evil.example:{lab.port}",
+        )
         assert await refused(rebound) == 403
 
     asyncio.run(walk())
@@ -190,9 +195,47 @@ def test_any_handshake_gets_an_answer_and_none_gets_in_without_the_token(host, o
 
 def test_the_token_opens_from_the_query_or_the_cookie_only():
     def ask(path="/", **headers):
-        return AccessPolicy(token="t0k").refusal(Request(path=path, headers=Headers({"Host": "10.0.0.2:8080", **headers})))
+        return AccessPolicy(token="t0k").refusal(
+            Request(path=path, headers=Headers({"Host": "10.0.0.2:8080", **headers}))
+        )
 
     assert ask() is not None and ask("/?token=t0K") is not None and ask(Cookie="hvslab_token=t0") is not None
     assert ask("/?token=t0k") is None and ask(Cookie="a=b; hvslab_token=t0k") is None
     assert ask("/?token=t0k", Upgrade="websocket", Origin="http://evil.example") is not None
-    assert ask("/?token=t0k", Upgrade="websocket", Origin="http://10.0.0.2:8080") is None
+    handshake = {"Upgrade": "websocket", "Sec-WebSocket-Protocol": PROTOCOL[0]}
+    assert ask("/?token=t0k", Origin="http://10.0.0.2:8080", **handshake) is None
+
+
+def test_a_client_without_the_labs_subprotocol_is_refused_with_one_rate_limited_line(capsys):
+    """Issue 19 item 10, re-walked: viser printed two unthrottled lines ("Version mismatch -
+    connection rejected") for every websocket that did not offer its subprotocol (30 such
+    clients, 60 lines). They are refused at the handshake and logged as any misbehaving client."""
+    lab = Guarded(AccessPolicy())  # its own log: the rate limit counts from zero
+
+    async def walk(clients: int) -> list[int]:
+        codes = []
+        for _ in range(clients):
+            opening = connect(f"ws://127.0.0.1:{lab.port}", origin=f"http://127.0.0.1:{lab.port}")
+            try:
+                async with opening as ws:
+                    await asyncio.wait_for(ws.recv(), 10)
+                codes.append(101)
+            except InvalidStatus as refusal:
+                codes.append(refusal.response.status_code)
+            except ConnectionClosed:
+                codes.append(101)  # let in, then closed by viser
+        return codes
+
+    try:
+        codes = asyncio.run(walk(8))
+
+        async def own_page() -> int:
+            async with lab.open() as ws:
+                return len(await first_message(ws))
+
+        assert asyncio.run(own_page()) > 0  # viser's own client still connects
+    finally:
+        lab.server.stop()
+    assert codes == [403] * 8, codes
+    assert len(lab.lines) == 5 and all("subprotocol" in line for line in lab.lines), lab.lines
+    assert "Version mismatch" not in capsys.readouterr().out
