@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 
 from core.hardware.sample import Die
 from webapp.access import AccessPolicy, guarded_server
-from webapp.drag import GizmoDrag
+from webapp.drag import FINE_SCALE, GizmoDrag
 from webapp.lab.settings import LabSettings
 from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
@@ -91,9 +91,6 @@ class Presenter:
             "3D view live",
             self.scene_live,
             order=order,
-            hint="Off: the 3D view stays as it is while the servo runs and catches up when it pauses or "
-            "stops. Without a GPU every 3D frame costs the browser a tenth of a second of CPU, which the "
-            "live images then get",
         )
 
         @box.on_update
@@ -194,6 +191,14 @@ class App:
         self.close()
 
 
+VIEW_NOTE = (
+    "<small>Die frames the die and its target (cyan), Field what the microscope sees, Stage the "
+    "hexapod. 3D view live off: the 3D view waits for a pause, and a browser without a GPU gives its "
+    f"CPU to the images. Fine drag: the target moves {FINE_SCALE:g} of the way the gizmo went.</small>"
+)
+"""What the 3D view buttons and the two boxes below them do, shown under them."""
+
+
 def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings(), die: Die | None = None) -> App:
     """Build the lab on ``server`` and start its threads (about 1 s: the die texture and the runner);
     ``die``: the user's sample (default: the procedural die)."""
@@ -221,6 +226,8 @@ def build_app(server: viser.ViserServer, settings: AppSettings = AppSettings(), 
     presenter = Presenter(lab, scene, panels, settings.frame_hz, settings.scene_hz, settings.scene_live)
     scene_live = presenter.add_toggle(server.gui, order=reset.order + 0.55)
     drag.add_toggle(server.gui, order=reset.order + 0.6)
+    # What these three do, as a note below them: viser opens a hint above its widget, here over the run buttons.
+    server.gui.add_markdown(VIEW_NOTE, order=reset.order + 0.65)
     server.on_client_connect(lambda client: scene.cameras.show(client, "Die"))
     presenter.tick()  # the scene shows the lab's first state, which the first camera frames
     scene.frame_initial_camera()

@@ -28,8 +28,6 @@ class GizmoDrag:
             f"Fine drag (×{FINE_SCALE:g})",
             False,
             order=order,
-            hint=f"A gizmo drag moves the target {FINE_SCALE:g} of the way the gizmo went, from where the "
-            "drag began; the gizmo jumps there on release",
         )
 
         @box.on_update

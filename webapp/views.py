@@ -160,8 +160,6 @@ class CameraFraming:
             "3D view",
             VIEWS,
             order=order,
-            hint="Die: the die and its target (cyan); Field: what the microscope sees, for fine drags; "
-            "Stage: the whole hexapod",
         )
 
         @toggle.on_click

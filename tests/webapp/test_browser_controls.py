@@ -350,22 +350,29 @@ def test_plots_are_tall_readable_and_each_reachable(lab_app, page):
 
 
 def test_no_tooltip_covers_the_run_buttons(lab_app, page):
-    """Issue 19 item 8: the "Start preset" tooltip opened over the Start-Reset buttons."""
+    """Issue 19 item 8: the "Start preset" tooltip opened over the Start-Reset buttons; re-walked,
+    so did those of the 3D view buttons, "3D view live" and "Fine drag", just below them (viser
+    opens a hint above its widget)."""
     page.locator("label").filter(has_text=exact("Method")).first.scroll_into_view_if_needed()
-    buttons = [page.get_by_role("button", name=n, exact=True).bounding_box() for n in ("Start", "Reset")]
-    for label in ("Method", "Start preset"):
-        page.locator("label").filter(has_text=exact(label)).first.hover()
-        dropdown(page, label).hover()
+    page.get_by_role("button", name="Start", exact=True).scroll_into_view_if_needed()
+    names = ("Start", "Pause", "Step", "Reset")
+    buttons = [page.get_by_role("button", name=n, exact=True).bounding_box() for n in names]
+    below = [(label, dropdown(page, label)) for label in ("3D view live", "Fine drag (×0.1)", "Method", "Start preset")]
+    below += [(view, page.get_by_role("button", name=view, exact=True)) for view in ("Die", "Field", "Stage")]
+    for label, widget in below:
+        widget.hover()
         time.sleep(1.0)  # viser opens a hint after 0.5 s
         for tip in page.locator("[role=tooltip]").all():
             r = tip.bounding_box()
-            for b in buttons:
+            for name, b in zip(names, buttons):
                 assert r is None or not (
                     r["x"] < b["x"] + b["width"]
                     and b["x"] < r["x"] + r["width"]
                     and r["y"] < b["y"] + b["height"]
                     and b["y"] < r["y"] + r["height"]
-                ), f"the {label} tooltip covers a run button"
+                ), f"the {label} tooltip covers {name}"
+        page.mouse.move(900, 950)  # off the panel: the tooltip closes
+        time.sleep(0.3)
 
 
 def test_the_users_sample_is_uploaded_onto_a_die_of_the_typed_size(lab_app, page, tmp_path):
