@@ -73,8 +73,15 @@ def run(checkout: Path, name: str, out: Path) -> dict:
     return summary
 
 
+def iteration_rows(path: Path) -> list[dict]:
+    """A records CSV's iteration rows: without the final row (the pose after the last move, no
+    image measured) that ``hvslab trial --out`` ends with since 2026-12-24."""
+    rows = list(csv.DictReader(path.open()))
+    return rows[:-1] if rows and rows[-1]["eI_per_pixel"] == "nan" else rows
+
+
 def differences(a: Path, b: Path) -> str:
-    ra, rb = list(csv.DictReader(a.open())), list(csv.DictReader(b.open()))
+    ra, rb = iteration_rows(a), iteration_rows(b)
     if len(ra) != len(rb):
         return f"{len(ra)} rows against {len(rb)}"
     worst, where = 0.0, ""

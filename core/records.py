@@ -86,7 +86,8 @@ def write_records(
 
 class TrialJournal:
     """One trial on disk: ``<stem>.csv`` (header :attr:`IterationRecord.FIELDS`, one row per
-    iteration, handed to the OS after every row) and ``<stem>.json`` (the trial's configuration,
+    iteration, handed to the OS after every row, and for a trial that stopped a last ``final``
+    row) and ``<stem>.json`` (the trial's configuration,
     the changes :meth:`note` records, the writing process (``pid``, ``host``), and once it has
     ended its status and :meth:`core.servo.ServoRunner.summary`).
 
@@ -127,10 +128,15 @@ class TrialJournal:
     def closed(self) -> bool:
         return self._file.closed
 
-    def append(self, record: IterationRecord) -> None:
+    def append(self, record: IterationRecord, final: bool = False) -> None:
+        """One iteration's row; ``final``: the trial's last row, the pose after its last move
+        (:meth:`core.trial.ServoRunner.final_record`), not counted in ``iterations_saved``."""
         self._rows.writerows(record_rows([record]))
         self._file.flush()
-        self.rows += 1
+        if final:
+            self._meta["final_row"] = True
+        else:
+            self.rows += 1
 
     def note(self, iteration: int, what: str, value: Any) -> None:
         """Record a change made while the trial runs (a new target, gains, ...) before ``iteration``."""

@@ -281,6 +281,37 @@ class ServoRunner:
             "gains": asdict(self.gains),
         }
 
+    def final_record(self) -> IterationRecord | None:
+        """Once the trial has stopped, the pose after its last move (a settled trial's last move
+        puts z onto the fitted focus peak): iteration = the iterations run, v = 0, the true and the
+        stage's errors of :meth:`summary`, and NaN where only an image would tell (no frame is
+        taken there). None while the trial runs."""
+        if not self.done or not self.records:
+            return None
+        nan = math.nan
+        return IterationRecord(
+            self.iteration,
+            (0.0,) * 6,
+            tuple(float(v) for v in self.pose_error()),
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            self.observer.light_level,
+            nan,
+            nan,
+            nan,
+            tuple(float(v) for v in self.stage.pose()),
+            tuple(float(v) for v in self.stage_error()),
+        )
+
+    def saved_records(self) -> list[IterationRecord]:
+        """What a records file holds: the iterations, then :meth:`final_record` once stopped, so
+        that its last row is the trial's result."""
+        final = self.final_record()
+        return self.records + ([final] if final is not None else [])
+
     # -- the loop's state, as the lab and the reports read it ---------------------------
     @property
     def records(self) -> list[IterationRecord]:

@@ -394,11 +394,13 @@ def trial_config(args: argparse.Namespace):
 
 
 def write_records(path: Path, runner) -> None:
-    """A runner's records to ``path`` (:func:`core.records.write_records`); a bad suffix is a UsageError."""
+    """A runner's records to ``path`` (:func:`core.records.write_records`), ending with the pose
+    after the last move once the trial has stopped (:meth:`core.trial.ServoRunner.saved_records`);
+    a bad suffix is a UsageError."""
     from core.records import write_records as write
 
     try:
-        write(_records_path(str(path)), runner.records)
+        write(_records_path(str(path)), runner.saved_records())
     except argparse.ArgumentTypeError as exc:
         raise UsageError(str(exc)) from None
 

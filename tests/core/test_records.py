@@ -133,7 +133,8 @@ def test_the_one_writer_writes_what_the_four_wrote(tmp_path):
     crlf = "".join(line + "\r\n" for line in _LINES).encode()
 
     class Runner:
-        records = recs
+        def saved_records(self):
+            return recs
 
     cli_write(tmp_path / "cli.csv", Runner())
     assert (tmp_path / "cli.csv").read_bytes() == crlf

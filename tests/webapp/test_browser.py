@@ -282,7 +282,8 @@ def test_records_download_as_csv_and_png(lab_app, page):
     path = d.value.path()
     lines = Path(path).read_text().strip().split("\n")
     assert d.value.suggested_filename.endswith(".csv")
-    assert lines[0].startswith("iteration,vx,vy,vz") and len(lines) == len(app.lab.snapshot().records) + 1
+    s = app.lab.snapshot()  # a trial that stopped ends with the pose after its last move
+    assert lines[0].startswith("iteration,vx,vy,vz") and len(lines) == len(s.saved_records or s.records) + 1
     with page.expect_download(timeout=30_000) as d:
         click(page, "Save images (PNG)")
     data = Path(d.value.path()).read_bytes()

@@ -5,6 +5,7 @@ trials, readable plots. Same launch helpers and skip rules as :mod:`tests.webapp
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 import subprocess
@@ -140,8 +141,9 @@ def run_buttons(page: Page) -> list:
 
 
 def test_the_final_status_is_the_trial_the_cli_reports(lab_app, page):
-    """Issue 19 item 3 (and item 8's doubled "converged: converged"): the status line gives the
-    pose error after the last move, as ``hvslab trial --scenario paper-6dof --json`` does."""
+    """Issue 19 item 3 (and item 8's doubled "converged: converged"): the status line and the
+    downloaded CSV's last row give the pose error after the last move, as ``hvslab trial
+    --scenario paper-6dof --json`` does."""
     _, app = lab_app
     click(page, "Reset")
     wait_shown_iteration(page, lambda n: n == 0)
@@ -181,6 +183,11 @@ def test_the_final_status_is_the_trial_the_cli_reports(lab_app, page):
     assert s.iteration == cli["iterations"] and s.converged == cli["converged"]
     assert np.allclose(shown[:3], want[:3], atol=6e-4) and np.allclose(shown[3:], want[3:], atol=6e-5), (shown, want)
     assert "converged: converged" not in text
+    with page.expect_download(timeout=30_000) as d:  # and so does the CSV's last row
+        click(page, "Download CSV")
+    rows = list(csv.DictReader(open(d.value.path(), newline="")))
+    last = [float(rows[-1][k]) for k in ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")]
+    assert len(rows) == s.iteration + 1 and np.allclose(last, want, rtol=0, atol=1e-9), (last, want)
     page.get_by_role("tab", name="Convergence").click()
     time.sleep(1.0)
     shot(page, "converged-log-plots")

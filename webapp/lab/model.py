@@ -141,8 +141,10 @@ class LabModel:
             summary = r.summary()
             self._final_error = tuple(float(v) for v in summary["final_error"].values())
             self._final_stage_error = tuple(float(v) for v in summary["stage_error"].values())
+            saved = r.saved_records()  # the iterations, then the pose after the last move
+            self.recorder.append(saved[-1], self.config, self.trial_id, self.lighting.schedule, final=True)
             self.recorder.close("converged" if r.converged else "stopped", lambda: summary)
-            self.past_trials.keep(self.trial_id, self.config, r.records, summary)
+            self.past_trials.keep(self.trial_id, self.config, saved, summary)
             self.notices.post(
                 "Trial converged" if r.converged else "Trial stopped",
                 f"iteration {r.iteration}: {r.stop_reason}",
@@ -214,6 +216,7 @@ class LabModel:
             desired_origin=self.desired_origin,
             light_version=self.lighting.version,
             records=tuple(r.records),
+            saved_records=tuple(r.saved_records()) if r.done else (),
             record_times=tuple(self._record_times),
             live_image=live,
             desired_image=r.desired_image,

@@ -61,16 +61,22 @@ class TrialRecorder:
         self._journal: TrialJournal | None = None
 
     def append(
-        self, rec: IterationRecord, config: TrialConfig, trial_id: int, light_steps: tuple[tuple[int, float], ...]
+        self,
+        rec: IterationRecord,
+        config: TrialConfig,
+        trial_id: int,
+        light_steps: tuple[tuple[int, float], ...],
+        final: bool = False,
     ) -> None:
-        """Save one iteration of trial ``trial_id`` (run with ``config`` and ``light_steps``)."""
+        """Save one iteration of trial ``trial_id`` (run with ``config`` and ``light_steps``), or
+        with ``final`` its last row (:meth:`core.records.TrialJournal.append`)."""
         if self.folder is None:
             return
         try:
             if self._journal is None:
                 stem = f"trial-{time.strftime('%Y%m%dT%H%M%S')}-{trial_id:03d}-{config.scenario.name}-{config.method}"
                 self._journal = TrialJournal(self.folder, stem, config, trial_id=trial_id, light_steps=light_steps)
-            self._journal.append(rec)
+            self._journal.append(rec, final)
         except OSError as exc:
             self._stop(exc)
 

@@ -81,6 +81,9 @@ class LabSnapshot:
     records: tuple[IterationRecord, ...]
     record_times: tuple[float, ...]
     """time.monotonic() when each record was made (same length as ``records``)."""
+    saved_records: tuple[IterationRecord, ...]
+    """Once the trial has stopped, what its CSV holds: ``records``, then the pose after the last
+    move (:meth:`core.trial.ServoRunner.saved_records`); empty while it runs."""
     live_image: NDArray[np.uint8] | None
     desired_image: NDArray[np.float32]
     error_image: NDArray[np.float32] | None

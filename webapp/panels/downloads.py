@@ -50,7 +50,8 @@ class Downloads:
 
     def _send_csv(self, event) -> None:
         snap = self._lab.snapshot()
-        self._send(event, trial_name(snap.trial_id, snap.config), records_csv(snap.records).encode())
+        records = snap.saved_records or snap.records  # stopped: ending with the pose after the last move
+        self._send(event, trial_name(snap.trial_id, snap.config), records_csv(records).encode())
 
     def _send_past(self, event) -> None:
         chosen = self.past_trial.value

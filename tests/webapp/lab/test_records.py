@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.records import records_csv
+from core.records import read_records, records_csv
 from core.servo.record import IterationRecord
 from tests.webapp.lab.conftest import FAST
 from webapp.lab.commands import (
@@ -71,6 +71,10 @@ def test_every_trial_is_saved_as_it_runs_and_ends_with_its_summary(tmp_path):
     meta = json.loads(second.read_text())
     assert meta["status"] == "stopped" and meta["summary"]["stop_reason"] == s.stop_reason
     assert meta["iterations_saved"] == s.iteration == 6
+    assert meta["final_row"] is True and "final_row" not in json.loads(first.read_text())  # re-armed: no final pose
+    last = read_records(second.with_suffix(".csv"))  # the iterations, then the pose after the last move
+    assert len(last) == 7 and last[:-1] == list(s.records) and last[-1].v == (0.0,) * 6
+    assert last[-1].error_um_deg == pytest.approx(s.final_error, abs=1e-9)
 
 
 def test_a_records_folder_that_cannot_be_written_is_reported_and_the_lab_goes_on(tmp_path):
@@ -110,7 +114,8 @@ _ANY_COMMAND = st.sampled_from([Start(), Pause(), StepOnce(), StepOnce(), StepOn
 @given(st.lists(_ANY_COMMAND, min_size=1, max_size=12))
 def test_saved_trials_match_what_ran_whatever_the_commands(commands):
     """Any sequence of commands: every saved trial's CSV holds exactly the iterations its JSON
-    counts, numbered from 0 without gaps, and the lab's shutdown closes the last one."""
+    counts, numbered from 0 without gaps (a trial that stopped, then its final pose), and the
+    lab's shutdown closes the last one."""
     import tempfile
     from pathlib import Path
 
@@ -125,6 +130,8 @@ def test_saved_trials_match_what_ran_whatever_the_commands(commands):
             with open(meta_path.with_suffix(".csv"), newline="") as f:
                 rows = list(csv.reader(f))[1:]
             assert meta["status"] != "running"  # closed when the lab shut down at the latest
-            assert len(rows) == meta["iterations_saved"] >= 1
+            final = meta.get("final_row", False)  # a trial that stopped ends with the pose after its last move
+            assert len(rows) == meta["iterations_saved"] + final and meta["iterations_saved"] >= 1
             iterations = [int(float(r[0])) for r in rows]
             assert iterations == list(range(len(rows)))
+            assert final == (meta["status"] in ("converged", "stopped"))

@@ -35,6 +35,14 @@ def test_the_final_error_is_the_pose_after_the_last_move_as_the_cli_reports_it()
     assert s.final_error == pytest.approx(tuple(want["final_error"].values()), abs=1e-9)
     assert [r.error_um_deg for r in s.records] == [r.error_um_deg for r in cli.records]
     assert abs(s.records[-1].error_um_deg[2] - s.final_error[2]) > 0.1  # what the status showed before
+    # its CSV (the download, the past trial, the journal) ends with that pose, as the CLI's --out does
+    final = s.saved_records[-1]
+    assert s.saved_records[:-1] == s.records and final.iteration == s.iteration and final.v == (0.0,) * 6
+    assert final.error_um_deg == pytest.approx(s.final_error, abs=1e-9)
+    assert final.stage_error_um_deg == pytest.approx(s.final_stage_error, abs=1e-9)
+    np.testing.assert_array_equal(final.row(), cli.saved_records()[-1].row())  # NaN where no image was taken
+    assert s.past_trials[0].trial_id == s.trial_id
+    np.testing.assert_array_equal(s.past_trials[0].records[-1].row(), final.row())
 
 
 def test_after_reset_the_images_show_the_start_pose(fresh):
