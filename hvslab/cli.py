@@ -595,7 +595,7 @@ def cmd_plot(args) -> int:
         raise UsageError(f"{args.records}: {exc}" if isinstance(exc, OSError) else str(exc)) from None
     if not records:
         raise UsageError(f"{args.records}: no iterations in it")
-    summary = meta.get("summary") or {"converged": False, "iterations": len(records)}
+    summary = meta.get("summary") or {"converged": False, "iterations": sum(not r.is_final for r in records)}
     status = journal_status(meta, records)
     title = f"{args.records.stem}" + (f" · {status}" if status else "")
     errors_m = np.array([r.error_um_deg[:3] for r in records]) * 1e-6

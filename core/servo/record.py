@@ -80,6 +80,12 @@ class IterationRecord:
     LEGACY_LENGTH = 28
     """Records written before the stage's error was recorded end at ``q_rz``."""
 
+    @property
+    def is_final(self) -> bool:
+        """The row a stopped trial's records end with (:meth:`core.trial.ServoRunner.final_record`):
+        no image taken (NaN features and timings), no command."""
+        return math.isnan(self.eI_per_pixel) and math.isnan(self.render_ms) and not any(self.v)
+
     def row(self) -> list[float]:
         return [
             self.iteration,

@@ -178,7 +178,8 @@ def test_trial_json_and_csv(tmp_path):
     assert len(rows) == 5 and [int(float(r[0])) for r in rows[1:]] == [0, 1, 2, 3]
     # the last row is the pose after the last move: no command, the errors the JSON reports
     last = IterationRecord.from_row(rows[-1])
-    assert last.v == (0.0,) * 6 and math.isnan(last.eI_per_pixel)
+    assert last.v == (0.0,) * 6 and math.isnan(last.eI_per_pixel) and last.is_final
+    assert not any(IterationRecord.from_row(r).is_final for r in rows[1:-1])
     assert last.error_um_deg == tuple(summary["final_error"].values())
     assert last.stage_error_um_deg == tuple(summary["stage_error"].values())
     assert last.error_um_deg != IterationRecord.from_row(rows[-2]).error_um_deg  # not the last iteration's
