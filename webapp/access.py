@@ -85,6 +85,9 @@ class AccessPolicy:
     def refusal(self, request: Request) -> str | None:
         """Why this handshake is refused, or None to let it through."""
         headers = request.headers
+        twice = next((n for n in HANDSHAKE_HEADERS if len(headers.get_all(n)) > 1), None)
+        if twice is not None:  # which one counts is ambiguous (and websockets' get() raises)
+            return f"its {twice} header is given more than once"
         host = headers.get("Host", "")
         if self.token is None and _hostname(host) not in LOOPBACK_NAMES:
             # Without a token only loopback names: a DNS-rebound page (evil.example resolving to
@@ -115,6 +118,10 @@ class AccessPolicy:
             return False
         morsel = cookie.get(TOKEN_COOKIE)
         return morsel is not None and _same(morsel.value, self.token)
+
+
+HANDSHAKE_HEADERS = ("Host", "Origin", "Upgrade", "Cookie", "Sec-WebSocket-Protocol")
+"""The headers :meth:`AccessPolicy.refusal` reads; each must come at most once."""
 
 
 @dataclass

@@ -18,7 +18,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.http11 import Request
 
 from tests.webapp.test_serve import served  # noqa: F401  (fixture)
-from webapp.access import AccessPolicy, ClientLog, guarded_server
+from webapp.access import HANDSHAKE_HEADERS, AccessPolicy, ClientLog, guarded_server
 
 PROTOCOL = [f"viser-v{viser.__version__}"]
 
@@ -191,6 +191,17 @@ def test_any_handshake_gets_an_answer_and_none_gets_in_without_the_token(host, o
     request = Request(path="/?" + query, headers=headers)
     assert AccessPolicy(token="the-token").refusal(request) is not None
     AccessPolicy().refusal(request)  # answers
+
+
+@pytest.mark.parametrize("name", HANDSHAKE_HEADERS)
+def test_a_header_given_twice_is_refused_with_a_reason(name):
+    """Two Host headers got an HTTP 500 (websockets' get() raised in the policy), not a refusal."""
+    ok = {"Host": "127.0.0.1:8080", "Upgrade": "websocket", "Origin": "http://127.0.0.1:8080",
+          "Cookie": "a=b", "Sec-WebSocket-Protocol": PROTOCOL[0]}
+    assert AccessPolicy().refusal(Request(path="/", headers=Headers(ok))) is None
+    headers = Headers(ok)
+    headers[name] = ok[name]  # Headers appends: the same header a second time
+    assert AccessPolicy().refusal(Request(path="/", headers=headers)) == f"its {name} header is given more than once"
 
 
 def test_the_token_opens_from_the_query_or_the_cookie_only():
