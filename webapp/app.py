@@ -141,9 +141,17 @@ class Presenter:
             self.scene.show_die(self.lab.statics)
         pose = np.asarray(snap.pose)
         shown = self._shown.get("pose")
+        # A trial re-armed by Reset, a preset, a random start or a new die (not by a new target,
+        # whose drag the camera must not follow) is framed again as at a first load: the die
+        # view of the old trial's end may cut the die at the new start.
+        new_trial = (
+            snap.trial_id != self._shown.setdefault("trial_id", snap.trial_id) and snap.desired_origin == "reset"
+        )
+        self._shown["trial_id"] = snap.trial_id
         if shown is None or (exact and not np.array_equal(pose, shown)) or self._visible_motion(pose, shown):
             self._shown["pose"] = pose
             self.scene.show_stage(pose)
+        jumped = new_trial and shown is not None and self._visible_motion(pose, shown)
         if snap.desired_version != self._shown.get("desired_version"):
             self._shown["desired_version"] = snap.desired_version
             if snap.desired_origin != "gizmo":
@@ -163,6 +171,8 @@ class Presenter:
             self._shown["trajectory"] = key
             self._shown["trajectory_end"] = traj[-1] if len(traj) else np.zeros(3)
             self.scene.show_trajectory(traj)
+        if jumped:
+            self.scene.frame_again()
 
     def _visible_motion(self, pose: np.ndarray, shown: np.ndarray) -> bool:
         d = np.abs(pose - shown)

@@ -470,6 +470,11 @@ class LabScene:
         self.server.initial_camera.position = start.position
         self.server.initial_camera.look_at = start.look_at
 
+    def frame_again(self) -> None:
+        """Frame the initial camera and every browser's again to the poses shown now (a new start)."""
+        self.frame_initial_camera()
+        self.cameras.show_again(self.server.get_clients().values())
+
     def show_trajectory(self, points_camera: Array) -> None:
         """The die's path (Fig. 4d): camera-frame positions (N, 3), drawn in F."""
         n = len(points_camera)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,6 +139,13 @@ class CameraFraming:
 
             cam.on_update(follow)
         self._shown[client.client_id] = (view, aspect, v, time.monotonic())
+
+    def show_again(self, clients: Iterable[viser.ClientHandle]) -> None:
+        """Frame each of ``clients`` again to the view it was last shown, or to the die view (a
+        first load's) if its user has moved the camera since: the stage jumped to a new start."""
+        for client in clients:
+            shown = self._shown.get(client.client_id)
+            self.show(client, shown[0] if shown is not None else VIEWS[0])
 
     def _follow_canvas(self, client: viser.ClientHandle, cam: viser.CameraHandle) -> None:
         shown = self._shown.get(client.client_id)

@@ -21,7 +21,7 @@ import pytest
 from core.units import POSE_UNITS
 from tests.webapp.chromium import CHROMIUM, CHROMIUM_ARGS
 from tests.webapp.conftest import start_app
-from webapp.lab.commands import Pause, SetDesiredPose
+from webapp.lab.commands import ChoosePreset, Pause, SetDesiredPose
 
 SCREENSHOT = Path(__file__).resolve().parents[2] / "assets" / "screenshot.png"
 ITERATION = re.compile(r"^Iteration (\d+)$")
@@ -381,6 +381,11 @@ class Projection:
 def choose_view(page: Page, server, view: str) -> Projection:
     """Click a "3D view" button and wait until the browser reports the camera the lab set."""
     click(page, view)
+    return settled_view(page, server)
+
+
+def settled_view(page: Page, server) -> Projection:
+    """The browser's camera once it has stopped moving."""
     client = next(iter(server.get_clients().values()))
     deadline = time.monotonic() + 15
     while True:
@@ -421,6 +426,33 @@ def test_the_3d_view_frames_the_die_and_the_target_and_toggles_to_the_stage(lab_
     assert w < 0.15 * box["width"], "the stage view shows more than the die"
     shown = choose_view(page, server, "Die")
     assert shown.extent(die)[0] > 0.5 * box["width"] or shown.extent(die)[1] > 0.5 * box["height"]
+
+
+def test_reset_frames_the_die_view_again(lab_app, page):
+    """Issue 19 item 7, re-walked: after Reset the camera kept the die view of the converged pose,
+    and the die, back at its start, was cut at the canvas' edge. Reset frames it like a first load."""
+    server, app = lab_app
+    app.lab.post(ChoosePreset("paper-6dof"))  # a start off the target in all six axes
+    try:
+        re_arm(page, app)
+        start = app.lab.snapshot().pose
+        click(page, "Start")
+        app.lab.wait_for(lambda s: s.done, 240)
+        choose_view(page, server, "Die")  # the die where the trial took it
+        click(page, "Reset")
+        app.lab.wait_for(lambda s: s.iteration == 0 and s.pose == start)
+        wait_shown_iteration(page, lambda n: n == 0)
+        time.sleep(1.0)  # the scene's update, then the camera's
+        shown = settled_view(page, server)
+        die, target = die_and_target(app)
+        w, h, inside = shown.extent(np.concatenate([die, target]))
+        box = shown.box
+        print(f"after Reset: die and target span {w:.0f} x {h:.0f} px of a {box['width']:.0f} x {box['height']:.0f}")
+        assert inside, "after Reset the die or its target is off the canvas"
+        assert w > 0.6 * box["width"] or h > 0.6 * box["height"], "after Reset the die is not framed"
+    finally:
+        app.lab.post(ChoosePreset("paper-compare"))
+        re_arm(page, app)
 
 
 def drag_x_arrow(page: Page, app, shown: Projection, frac: float, pixels: float) -> np.ndarray:
