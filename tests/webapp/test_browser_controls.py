@@ -394,6 +394,21 @@ def test_the_users_sample_is_uploaded_onto_a_die_of_the_typed_size(lab_app, page
     shot(page, "sample-uploaded")
 
 
+def test_a_bad_die_size_is_refused_as_it_is_typed(lab_app, page):
+    """Issue 19 item 1's rule, re-walked on the die size box: "abc" and "0.1, 6" were kept
+    silently, to be refused only at the next upload. Now each is one notification at once, and
+    the box shows the size in force again."""
+    label = "Die size W, H (mm)"
+    type_slowly(page, label, "12, 6", then="Enter")
+    wait_until(lambda: box(page, label).input_value() == "12, 6", what="the die size typed")
+    for typed in ("abc", "0.1, 6"):
+        close_notifications(page)
+        type_slowly(page, label, typed)
+        wait_until(lambda: toasts(page) == [f"{label}: refused"], what=f"one refusal of {typed!r}")
+        wait_until(lambda: box(page, label).input_value() == "12, 6", what="the die size reverted")
+    assert lab_app[1].panels.sample_file.die_size.value == pytest.approx((12e-3, 6e-3))
+
+
 def test_enter_applies_a_typed_number_at_once(lab_app, page):
     """Issue 19 items 1 and 9: Enter commits the typed value (the latency benchmark times from
     it). The x box's typing pause is made 60 s here, so only Enter can apply "20" within 10 s."""

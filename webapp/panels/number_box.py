@@ -1,12 +1,13 @@
-"""A number the user types: a text box applied once, after a pause in typing, exactly as typed.
+"""A value the user types (a number, a die size): a text box applied once, after a pause in
+typing, exactly as typed.
 
 viser's number and slider boxes send every keystroke ("0.5" arrives as 0, then 0.5; "abc" never
 arrives), so a box that applies what it receives applies values nobody meant. A text box sends
-the raw text instead; :class:`NumberBox` waits until the typing has paused for ``settle_s``, or
+the raw text instead; :class:`TypedBox` waits until the typing has paused for ``settle_s``, or
 the user pressed Enter (each box sits in a form of its own, which Enter submits:
-:meth:`~webapp.panels.widgets.Widgets.number`), and applies the text once: a number in range is
-posted as it was typed; anything else is refused with one notification, and the box shows the
-value in force again.
+:meth:`~webapp.panels.widgets.Widgets.text_box`), and applies the text once: a valid value (for
+:class:`NumberBox`, a number in range) is posted as it was typed; anything else is refused with
+one notification, and the box shows the value in force again.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 import viser
 
@@ -26,6 +27,8 @@ from webapp.panels import notifications
 
 SETTLE_S = 0.6
 """Pause in typing after which a typed number applies."""
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -71,27 +74,28 @@ def parsed_number(text: Any, lo: float, hi: float, integer: bool = False) -> tup
     return x, ""
 
 
-class NumberBox:
-    """A text box holding a number in ``rng``; ``command(value)`` is posted for each value applied.
+class TypedBox(Generic[T]):
+    """A text box holding a ``T`` typed as text: ``parse(text)`` gives (the value, "") or (None,
+    why not), ``shown(value)`` the text of a value; ``command(value)`` is posted for each value applied.
 
-    ``value`` is the number in force (typed and accepted, or shown by the lab). Assigning it types
-    the number in the box, as a user would (it applies after the pause, or at :meth:`commit`: Enter).
+    ``value`` is the value in force (typed and accepted, or shown by the lab). Assigning it types
+    its text in the box, as a user would (it applies after the pause, or at :meth:`commit`: Enter).
     """
 
     def __init__(
         self,
         widgets: Host,
         handle: viser.GuiTextHandle,
-        rng: NumberRange,
-        initial: float,
-        command: Callable[[float], Command | None],
-        integer: bool = False,
+        initial: T,
+        parse: Callable[[str], tuple[T | None, str]],
+        shown: Callable[[T], str],
+        command: Callable[[T], Command | None],
         settle_s: float = SETTLE_S,
     ):
         self.handle: Any = handle  # viser types its value as read-only; assigning it is its public API
-        self.rng, self.integer, self.settle_s = rng, integer, settle_s
-        self._widgets, self._command = widgets, command
-        self.in_force = float(initial)
+        self.settle_s = settle_s
+        self._widgets, self._parse, self._shown, self._command = widgets, parse, shown, command
+        self.in_force = initial
         self._typed: str | None = None
         self._client: viser.ClientHandle | None = None
         self._timer: asyncio.TimerHandle | None = None
@@ -99,12 +103,12 @@ class NumberBox:
 
     # -- read like a widget ---------------------------------------------------------------------
     @property
-    def value(self) -> float:
-        return int(self.in_force) if self.integer else self.in_force
+    def value(self) -> Any:
+        return self.in_force
 
     @value.setter
     def value(self, value: Any) -> None:
-        self.handle.value = value if isinstance(value, str) else number_text(float(value))
+        self.handle.value = value if isinstance(value, str) else self._shown(value)
 
     @property
     def text(self) -> str:
@@ -117,14 +121,6 @@ class NumberBox:
     @property
     def visible(self) -> bool:
         return self.handle.visible
-
-    @property
-    def min(self) -> float:
-        return self.rng.lo
-
-    @property
-    def max(self) -> float:
-        return self.rng.hi
 
     @property
     def pending(self) -> bool:
@@ -142,7 +138,7 @@ class NumberBox:
         self._timer = asyncio.get_running_loop().call_later(self.settle_s, self.commit)
 
     def commit(self) -> None:
-        """Apply the typed text now (if any): post its number, or refuse it and show the value in force."""
+        """Apply the typed text now (if any): post its value, or refuse it and show the value in force."""
         with self._widgets.lock:
             self._commit()
 
@@ -153,20 +149,49 @@ class NumberBox:
         text, self._typed = self._typed, None
         if text is None:
             return
-        rng = self.rng
-        x, problem = parsed_number(text, rng.lo, rng.hi, self.integer)
+        x, problem = self._parse(text)
         if x is None:
+            kept = self._shown(self.in_force)
             notifications.notify(
-                self._widgets.server,
-                self._client,
-                f"{self.label}: refused",
-                f"{problem}; kept {self.in_force:g}",
-                "warning",
+                self._widgets.server, self._client, f"{self.label}: refused", f"{problem}; kept {kept}", "warning"
             )
-            self._widgets.push(self.handle, number_text(self.in_force))
+            self._widgets.push(self.handle, kept)
             return
         self.in_force = x
         self._widgets.post(self._command(x), owner=self)
+
+
+class NumberBox(TypedBox[float]):
+    """A text box holding a number in ``rng`` (:class:`TypedBox`)."""
+
+    def __init__(
+        self,
+        widgets: Host,
+        handle: viser.GuiTextHandle,
+        rng: NumberRange,
+        initial: float,
+        command: Callable[[float], Command | None],
+        integer: bool = False,
+        settle_s: float = SETTLE_S,
+    ):
+        self.rng, self.integer = rng, integer
+        super().__init__(widgets, handle, self._kind(initial), self._parsed, number_text, command, settle_s)
+
+    def _kind(self, x: float) -> float:
+        """A whole box's value is an int."""
+        return int(x) if self.integer else float(x)
+
+    def _parsed(self, text: str) -> tuple[float | None, str]:
+        x, problem = parsed_number(text, self.rng.lo, self.rng.hi, self.integer)
+        return (None, problem) if x is None else (self._kind(x), "")
+
+    @property
+    def min(self) -> float:
+        return self.rng.lo
+
+    @property
+    def max(self) -> float:
+        return self.rng.hi
 
     # -- following the lab (presenter thread) -----------------------------------------------------
     def show(self, value: float, snap: LabSnapshot) -> None:
@@ -175,6 +200,6 @@ class NumberBox:
         if self.pending or self._widgets.in_flight(self.handle) or not self._widgets.settled(self, snap):
             return
         x, _ = parsed_number(self.handle.value, -math.inf, math.inf)
-        self.in_force = float(value)
+        self.in_force = self._kind(value)
         if x is None or not math.isclose(x, value, rel_tol=1e-9, abs_tol=1e-12):
             self._widgets.push(self.handle, number_text(value))

@@ -11,6 +11,7 @@ import viser
 from core.hardware.sample import DieSpec
 from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX, sample_image
 from webapp.lab import commands as c
+from webapp.panels.number_box import TypedBox
 from webapp.panels.widgets import Widgets
 
 DIE_SIDE_MM = (1.0, 20.0)
@@ -30,20 +31,34 @@ def die_size_m(text: str) -> tuple[float, float]:
     return sides[0] * 1e-3, sides[1] * 1e-3
 
 
-def sample_command(name: str, content: bytes, size_text: str) -> c.LoadSample:
-    """The command an upload makes; ValueError (one line) for a bad file or die size."""
-    size_m = die_size_m(size_text)
+def parsed_die_size(text: str) -> tuple[tuple[float, float] | None, str]:
+    """(width, height) in metres and "", or (None, why not): the die size box's reading of ``text``."""
+    try:
+        return die_size_m(text), ""
+    except ValueError as exc:
+        return None, str(exc)
+
+
+def die_size_text(size_m: tuple[float, float]) -> str:
+    return f"{size_m[0] * 1e3:g}, {size_m[1] * 1e3:g}"
+
+
+def sample_command(name: str, content: bytes, size_m: tuple[float, float]) -> c.LoadSample:
+    """The command an upload makes onto a die of ``size_m``; ValueError (one line) for a bad file."""
     return c.LoadSample(sample_image(content, name), size_m, name)
 
 
 class SampleFile:
-    """The die size (mm) and an upload button that puts the user's image on the die."""
+    """The die size (mm; text that is not one is refused as it is typed, as a number box's) and
+    an upload button that puts the user's image on the die."""
 
     def __init__(self, gui: viser.GuiApi, widgets: Widgets, spec: DieSpec):
-        self.die_size = gui.add_text(
+        self.die_size: TypedBox[tuple[float, float]] = widgets.text_box(
+            gui,
             "Die size W, H (mm)",
-            initial_value=f"{spec.width_m * 1e3:g}, {spec.height_m * 1e3:g}",
-            hint="The uploaded die's width and height, in mm",
+            die_size_text((spec.width_m, spec.height_m)),
+            "The uploaded die's width and height, in mm",
+            lambda h: TypedBox(widgets, h, (spec.width_m, spec.height_m), parsed_die_size, die_size_text, _no_command),
         )
         self.load_sample = gui.add_upload_button(
             "Load die image",
@@ -52,8 +67,12 @@ class SampleFile:
             hint=f"PNG, PGM or TIFF, at most {MAX_SAMPLE_PX}x{MAX_SAMPLE_PX} px and {MAX_SAMPLE_BYTES // 2**20} MiB, "
             "seen from above; replaces the die and re-arms the trial",
         )
-        widgets.upload(
-            self.load_sample,
-            lambda name, content: sample_command(name, content, self.die_size.value),
-            "Sample refused",
-        )
+        widgets.upload(self.load_sample, self._command, "Sample refused")
+
+    def _command(self, name: str, content: bytes) -> c.LoadSample:
+        self.die_size.commit()  # a size typed just before the upload: applied, or refused and reverted
+        return sample_command(name, content, self.die_size.value)
+
+
+def _no_command(_size_m: tuple[float, float]) -> None:
+    """The die size applies at the next upload."""

@@ -11,7 +11,7 @@ import sys
 import threading
 import traceback
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import viser
 
@@ -19,9 +19,10 @@ from webapp.lab.commands import Command
 from webapp.lab.snapshot import LabSnapshot
 from webapp.lab.state import LabState
 from webapp.panels import notifications
-from webapp.panels.number_box import NumberBox, NumberRange, number_text
+from webapp.panels.number_box import NumberBox, NumberRange, TypedBox, number_text
 
 _MISSING = object()
+B = TypeVar("B", bound=TypedBox)
 
 
 class Changes:
@@ -51,7 +52,7 @@ class Widgets:
         self._tickets: dict[int, int] = {}
         self._seen: dict[int, Any] = {}
         """Per handle, the value its callback last saw or the server last wrote."""
-        self._boxes: list[NumberBox] = []
+        self._boxes: list[TypedBox] = []
         self.lock = threading.RLock()
         """Held by a widget's callback (viser's event loop) and by the presenter thread while it
         shows the lab's state in the widgets, so the presenter never writes a widget between a
@@ -96,13 +97,21 @@ class Widgets:
     ) -> NumberBox:
         """A box for a typed number in ``rng`` (:class:`~webapp.panels.number_box.NumberBox`)."""
         initial = float(min(max(initial, rng.lo), rng.hi))
+        return self.text_box(
+            gui, label, number_text(initial), hint, lambda h: NumberBox(self, h, rng, initial, command, integer)
+        )
+
+    def text_box(
+        self, gui: viser.GuiApi, label: str, text: str, hint: str | None, box: Callable[[viser.GuiTextHandle], B]
+    ) -> B:
+        """A text box showing ``text``, made a typed box (:class:`~webapp.panels.number_box.TypedBox`)
+        by ``box``: its text applies after a pause in typing, or at once on Enter."""
         form = gui.add_form(None)  # no header: Enter in the box submits it, so the typed text applies at once
         with form:
-            h = gui.add_text(label, number_text(initial), hint=hint)
-        box = NumberBox(self, h, rng, initial, command, integer)
-        form.on_submit(self.guard(lambda _event: box.commit()))  # after the box's keystrokes, in order
-        self._boxes.append(box)
-        return box
+            made = box(gui.add_text(label, text, hint=hint))
+        form.on_submit(self.guard(lambda _event: made.commit()))  # after the box's keystrokes, in order
+        self._boxes.append(made)
+        return made
 
     def flush(self) -> None:
         """Apply every box's typed text now (on viser's event loop), as a pause in typing would."""

@@ -3,6 +3,8 @@ the trial re-armed, the scene's die redrawn), refused with one notification othe
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ from hypothesis import strategies as st
 
 from core.hardware.sample_file import MAX_SAMPLE_BYTES, MAX_SAMPLE_PX
 from tests.webapp.panels.test_config_file import upload_to
+from webapp.panels.number_box import SETTLE_S
 from webapp.panels.sample_file import die_size_m, sample_command
 
 
@@ -43,7 +46,7 @@ def test_bad_die_sizes_are_one_line(text):
 )
 def test_bad_files_are_refused_in_one_line(content, why):
     with pytest.raises(ValueError, match=why) as e:
-        sample_command("f.png", content, "10, 5")
+        sample_command("f.png", content, (10e-3, 5e-3))
     assert "\n" not in str(e.value)
 
 
@@ -51,7 +54,7 @@ def test_bad_files_are_refused_in_one_line(content, why):
 @given(st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"P5", b"II*\x00"]), st.binary(max_size=300))
 def test_any_bytes_give_a_command_or_one_line(head, body):
     try:
-        sample_command("f.png", head + body, "10, 5")
+        sample_command("f.png", head + body, (10e-3, 5e-3))
     except ValueError as exc:
         assert "\n" not in str(exc)
 
@@ -59,14 +62,30 @@ def test_any_bytes_give_a_command_or_one_line(head, body):
 def test_a_bad_upload_is_one_notification_and_changes_nothing(app, gui, panels, notes, capfd):
     before = gui.settle()
     upload_to(panels.sample_file.load_sample, "notes.png", b"just text\n")
-    gui.set(panels.sample_file.die_size, "100, 5")
-    upload_to(panels.sample_file.load_sample, "it.png", _png())
-    gui.set(panels.sample_file.die_size, "10, 5")
     s = gui.settle()
     assert s.die_version == before.die_version and s.trial_id == before.trial_id
     assert app.lab.statics.die is app.scene.statics.die
-    assert [t for t, _, _ in notes] == ["Sample refused", "Sample refused"]
+    assert [t for t, _, _ in notes] == ["Sample refused"]
     assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_bad_die_size_is_refused_as_it_is_typed_and_the_box_reverts(app, gui, panels, notes):
+    """Issue 19 item 1's rule for the die size box: "abc" and "0.1, 6" were kept silently and only
+    refused at the next upload. Typed as a browser sends it, each is one notification once the
+    typing pauses, and the box shows the size in force again; a good size applies."""
+    box = panels.sample_file.die_size
+    gui.set(box, "10, 5")
+    for typed in ("abc", "0.1, 6", "100, 5", ""):
+        notes.clear()
+        box.handle.value = typed  # what viser does with a browser's text
+        time.sleep(SETTLE_S + 0.4)  # the pause in typing applies it (the browser's path)
+        assert [(t, level) for t, _, level in notes] == [("Die size W, H (mm): refused", "warning")], (typed, notes)
+        assert "give W, H in mm" in notes[0][1] and notes[0][1].endswith("kept 10, 5")
+        assert box.text == "10, 5" and box.value == pytest.approx((10e-3, 5e-3))
+    notes.clear()
+    gui.set(box, "6x4")
+    assert box.value == pytest.approx((6e-3, 4e-3)) and box.text == "6x4" and notes == []
+    gui.set(box, "10, 5")
 
 
 def test_a_die_too_small_for_the_start_pose_is_refused_and_the_die_kept(app, gui, panels):
