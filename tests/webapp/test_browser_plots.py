@@ -20,6 +20,7 @@ from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playw
     close_notifications,
     open_lab,
     playwright,
+    pytestmark,  # skipped, each test reported, without chromium or Playwright
     wait_shown_iteration,
 )
 
