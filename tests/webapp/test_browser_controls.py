@@ -28,6 +28,7 @@ from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playw
     focus_box,
     open_lab,
     playwright,
+    pytestmark,  # skipped, each test reported, without chromium or Playwright
     wait_shown_iteration,
 )
 from webapp.lab.commands import ChoosePreset, Pause, Reset, SetDesiredPose
