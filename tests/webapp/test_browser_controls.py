@@ -189,6 +189,8 @@ def test_the_final_status_is_the_trial_the_cli_reports(lab_app, page):
     rows = list(csv.DictReader(open(d.value.path(), newline="")))
     last = [float(rows[-1][k]) for k in ("x_um", "y_um", "z_um", "rx_deg", "ry_deg", "rz_deg")]
     assert len(rows) == s.iteration + 1 and np.allclose(last, want, rtol=0, atol=1e-9), (last, want)
+    wait_until(lambda: any(t.startswith("Received") for t in toasts(page)), what="viser's download notice")
+    close_notifications(page)  # it stays until closed; the next tests count notices
     page.get_by_role("tab", name="Convergence").click()
     time.sleep(1.0)
     shot(page, "converged-log-plots")

@@ -102,14 +102,17 @@ def test_records_csv_has_the_documented_header(compare_trial, tmp_path):
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == IterationRecord.FIELDS
-    assert len(rows) == len(runner.records) + 1
+    assert len(rows) == len(runner.records) + 2  # the header, the iterations, the pose after the last move
     assert all(len(r) == len(IterationRecord.FIELDS) for r in rows[1:])
-    assert [int(float(r[0])) for r in rows[1:]] == list(range(len(runner.records)))
+    assert [int(float(r[0])) for r in rows[1:]] == list(range(len(runner.records) + 1))
     col = {name: i for i, name in enumerate(IterationRecord.FIELDS)}
     last = runner.records[-1]
-    assert float(rows[-1][col["z_um"]]) == pytest.approx(last.error_um_deg[2])
-    assert float(rows[-1][col["q_rz"]]) == pytest.approx(last.pose[5])
-    assert float(rows[-1][col["light_level"]]) == last.light_level
+    assert float(rows[-2][col["z_um"]]) == pytest.approx(last.error_um_deg[2])
+    assert float(rows[-2][col["q_rz"]]) == pytest.approx(last.pose[5])
+    assert float(rows[-2][col["light_level"]]) == last.light_level
+    final = runner.summary()
+    assert float(rows[-1][col["z_um"]]) == pytest.approx(final["final_error"]["z_um"], abs=1e-12)
+    assert float(rows[-1][col["q_rz"]]) == pytest.approx(runner.stage.pose()[5], abs=1e-15)
 
 
 def test_records_parquet_and_bad_extension(compare_trial, tmp_path):
@@ -117,7 +120,7 @@ def test_records_parquet_and_bad_extension(compare_trial, tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
     write_records(tmp_path / "trial.parquet", runner)
     table = pq.read_table(tmp_path / "trial.parquet")
-    assert tuple(table.column_names) == IterationRecord.FIELDS and table.num_rows == len(runner.records)
+    assert tuple(table.column_names) == IterationRecord.FIELDS and table.num_rows == len(runner.saved_records())
     with pytest.raises(UsageError):
         write_records(tmp_path / "trial.json", runner)
 
