@@ -140,7 +140,11 @@ class ServoRunner:
         """Start a new trial: teach the desired pose, then move to the start pose."""
         config = config or self.config
         m = self.microscope
-        optics = replace(config.microscope.optics(), per_pixel_small_blur=m.config.optics.per_pixel_small_blur)
+        optics = replace(
+            config.microscope.optics(),
+            per_pixel_small_blur=m.config.optics.per_pixel_small_blur,
+            texture_interpolation=m.config.optics.texture_interpolation,
+        )
         if optics != m.config.optics:
             # Another lens, PSF, m or perspective (the camera's pose and intrinsics follow from
             # it): a new microscope on the same die.

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from core.blur import DOWNSAMPLED_MIN_SIGMA_PX, gaussian_blurs
 from core.camera_model import PinholeCamera
@@ -59,10 +60,19 @@ class Optics:
     "disk" (the geometric blur disk of radius 2 m |dz|, :mod:`core.hardware.psf`)."""
     spherical_aberration_m: float = 0.0
     """Longitudinal spherical aberration (m) of the "disk" PSF: blur above and below focus differ."""
+    texture_interpolation: str = "linear"
+    """How :meth:`SimulatedMicroscope.sharp_albedo` reads the prefiltered texture at each pixel's
+    die point: "linear", OpenCV's bilinear warp, whose low-pass depends on the sub-pixel phase
+    (variance t (1 - t) texel^2 at fraction t), or "spline", a cubic B-spline through the texels
+    (:func:`scipy.ndimage.map_coordinates`), a continuous image that does not (exploratory,
+    benchmarks/subpixel_focus.py; a frame in focus some 30 times slower). The mip path of large
+    blurs stays linear."""
 
     def __post_init__(self) -> None:
         if self.psf not in ("gaussian", "disk"):
             raise ValueError(f"psf must be 'gaussian' or 'disk', not {self.psf!r}")
+        if self.texture_interpolation not in ("linear", "spline"):
+            raise ValueError(f"texture_interpolation must be 'linear' or 'spline', not {self.texture_interpolation!r}")
 
     @property
     def px(self) -> float:
@@ -155,6 +165,33 @@ def mip_levels(
     return mips
 
 
+SPLINE_PAD_TEXELS = 8
+"""Background texels around the texture before its B-spline coefficients are computed: the
+cubic's reach and its prefilter's decay, so the die's edge meets the background as it does
+under the linear warp."""
+
+
+def spline_coefficients(texture: NDArray[np.float32], background: float) -> NDArray[np.float32]:
+    """Cubic B-spline coefficients of ``texture`` padded by :data:`SPLINE_PAD_TEXELS` of
+    ``background`` (texel (r, c) is coefficient (r + pad, c + pad))."""
+    padded = np.pad(texture, SPLINE_PAD_TEXELS, constant_values=background)
+    return ndimage.spline_filter(padded, order=3, output=np.float32, mode="mirror")
+
+
+def spline_albedo(
+    coefficients: NDArray[np.float32], texture_from_grid: NDArray[np.float64], size: tuple[int, int]
+) -> NDArray[np.float32]:
+    """The texture's cubic B-spline (:func:`spline_coefficients`) at each pixel's texture point,
+    ``texture_from_grid`` the homography from the grid's (u, v) to texture (column, row), on a
+    grid of ``size`` = (w, h)."""
+    w, h = size
+    v, u = np.mgrid[0:h, 0:w]
+    p = texture_from_grid @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    rows, cols = (p[i] / p[2] + SPLINE_PAD_TEXELS for i in (1, 0))
+    out = ndimage.map_coordinates(coefficients, [rows, cols], order=3, prefilter=False, mode="nearest")
+    return out.reshape(h, w).astype(np.float32)
+
+
 def prefiltered_texture(die: Die, o: Optics) -> NDArray[np.float32]:
     sigma_tex = o.sigma_optics_px * o.pixel_m / die.texel_m
     return cv2.GaussianBlur(
@@ -182,6 +219,9 @@ class SimulatedMicroscope:
         self._texture = prefiltered_texture(die, o)
         self._texels_per_px = o.pixel_m / die.texel_m
         self._mips = mip_levels(self._texture, self._texels_per_px, o.background_albedo)
+        self._spline = (
+            spline_coefficients(self._texture, o.background_albedo) if o.texture_interpolation == "spline" else None
+        )
         lap = cv2.Laplacian(self._texture, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REFLECT)
         self._max_laplacian = float(np.max(np.abs(lap))) * self._texels_per_px**2
         """Largest |Laplacian| of the sharp albedo in pixel units (albedo per px^2)."""
@@ -251,10 +291,13 @@ class SimulatedMicroscope:
         ``margin_px`` more pixels of the scene on every side of the view."""
         o = self.config.optics
         shift = np.array([[1.0, 0.0, -margin_px], [0.0, 1.0, -margin_px], [0.0, 0.0, 1.0]])
+        size = (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px)
+        if self._spline is not None:
+            return spline_albedo(self._spline, self._texture_from_view(T_cD) @ shift, size)
         return cv2.warpPerspective(
             self._texture,
             self._texture_from_view(T_cD) @ shift,
-            (o.width_px + 2 * margin_px, o.height_px + 2 * margin_px),
+            size,
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=o.background_albedo,

@@ -408,3 +408,55 @@ def test_stage_camera_follows_the_stage_pose():
     grabbed = camera.grab()
     assert np.array_equal(grabbed, microscope.render(stage.pose()))
     assert not np.array_equal(grabbed, microscope.render(np.zeros(6)))
+
+
+# ----------------------------------------------------------------------------------------
+# the texture's reading: bilinear or a cubic B-spline (Optics.texture_interpolation)
+# ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def spline_textured(textured):
+    """``textured`` with the texture read by its cubic B-spline."""
+    from dataclasses import replace
+
+    from core.hardware.microscope import SimulatedMicroscope
+
+    optics = replace(textured.config.optics, texture_interpolation="spline")
+    return SimulatedMicroscope(textured.die, replace(textured.config, optics=optics), pivot_m=textured.pivot_m)
+
+
+def test_texture_interpolation_is_linear_or_spline():
+    from core.hardware.microscope import Optics
+
+    assert Optics().texture_interpolation == "linear"
+    with pytest.raises(ValueError, match="texture_interpolation"):
+        Optics(texture_interpolation="cubic")
+
+
+def test_the_spline_meets_the_linear_warp_on_the_texels(textured, spline_textured):
+    """A quarter pixel off the home pose in x and y every pixel centre falls on a texel centre
+    (2 texels a pixel), where both readings give the texel itself, margin included; half a
+    texel from them (at home) the bilinear warp averages two texels and the spline does not."""
+    quarter = 0.25 * textured.config.optics.pixel_m
+    on_texels = textured.die_in_camera(_pose(x=quarter, y=quarter))
+    linear, spline = textured.sharp_albedo(on_texels, 3), spline_textured.sharp_albedo(on_texels, 3)
+    assert spline.shape == linear.shape == (SMALL_H + 6, SMALL_W + 6)
+    assert np.abs(spline - linear).max() < 1e-4
+    between = textured.die_in_camera(_pose())
+    assert np.abs(spline_textured.sharp_albedo(between) - textured.sharp_albedo(between)).max() > 0.01
+
+
+def test_the_spline_takes_the_sub_pixel_phase_out_of_G(textured, spline_textured):
+    """G of a frame in focus over half a pixel of stage x (one texel): the bilinear warp's
+    low-pass follows the phase, the spline's continuous image barely does."""
+    from core.servo.features import gradient_energy
+
+    def G_range(m):
+        shifts = np.arange(0.0, 0.5 + 1e-9, 0.05) * m.config.optics.pixel_m
+        G = [gradient_energy(m.defocused_albedo(m.die_in_camera(_pose(x=x)))) for x in shifts]
+        return np.ptp(G) / np.mean(G)
+
+    linear, spline = G_range(textured), G_range(spline_textured)
+    assert linear > 0.01
+    assert spline < 0.1 * linear
