@@ -17,12 +17,15 @@ default texture reading and with the spline, under floor vibration alone (``--va
 also no disturbance, vibration on z only, on x, y only, without its 12.5 Hz band, which the
 25 Hz loop samples at its Nyquist rate, and every disturbance). For each trial with vibration
 the die's exposure poses behind its last 20 focus-peak samples are rendered again, noiseless,
-with z held at the taught focus: what the die's lateral motion alone does to G.
+with z held at the taught focus: what the die's lateral motion alone does to G; and the
+trial's own focus-peak fit is run again on noiseless G of those poses, with the die at the
+taught x, y (z alone) and at its own: the fit's error without sensor noise.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -50,6 +53,7 @@ from core.units import UM  # noqa: E402
 
 RIGS = {"bench": {"preset": "paper-zoom", "psf": ""}, "ideal": {"preset": "ideal-gaussian", "psf": "gaussian"}}
 """The claims' lens (its own disk PSF) and the ideal rig's, as TrialConfig fields."""
+READINGS = ("linear", "spline")
 VIBRATION_PX = 0.02
 """The floor vibration's rms per axis (0.10 um, docs/simulator.md) on 5 um object pixels."""
 WINDOW_SAMPLES = 20
@@ -230,25 +234,43 @@ def trial(variant: str, interpolation: str, die: int, seed: int) -> dict:
         poses = np.array([p for p, _ in window])
         z = np.array([z for _, z in window])
         upper = z > np.median(z)  # the dither's upper samples
-        for reading in ("linear", "spline"):
+        taught = np.array(runner.observer.physical(runner.desired_pose), float)
+        z_alone = np.where(np.arange(6) == 2, poses, taught)  # the die at the taught x, y and angles
+        for reading in READINGS:
             lens = microscope("bench", die, reading, seed=seed)
             lens.focus_depth_m = runner.microscope.focus_depth_m
             g = lateral_G(lens, poses, taught_z)
             out[f"lateral_std_{reading}"] = float(np.std(g))
             out[f"lateral_step_{reading}"] = float(np.mean(g[upper]) - np.mean(g[~upper]))
+            for key, at in (("refit_z", z_alone), ("refit", poses)):
+                out[f"{key}_{reading}"] = refit(runner.loop.reference.peak, lens, at, taught_z)
     return out
+
+
+def refit(peak: FocusPeak, m: SimulatedMicroscope, poses: np.ndarray, taught_z: float) -> float:
+    """The trial's focus-peak fit (its model, m and s) on noiseless G at ``poses``: the peak
+    less the taught z (um), NaN where the fit cannot place it."""
+    gain = np.float32(m._electrons_per_albedo() * m.config.sensor.grey_per_e)
+    peak.clear()
+    for q in poses:
+        peak.add(float(q[2]), gradient_energy(m.defocused_albedo(m.die_in_camera(q)) * gain), 0.0)
+    fit = peak.fit()
+    return math.nan if fit is None else (fit[0] - taught_z) / UM
 
 
 def print_trials(variants: list[tuple[str, str]], dies: list[int], seeds: list[int]) -> None:
     print("\n## 2. Trials: the exploratory stop rule's IV-B condition on the bench rig, noise on\n")
     print("stage z error at the stop (um); lateral G: over the last 20 focus-peak samples, G of the die's")
     print("x, y (and rotations) at each exposure with z held at the taught focus, noiseless, over their mean:")
-    print("its std, and upper-dither samples' mean less lower ones' (both texture readings)\n")
+    print("its std, and upper-dither samples' mean less lower ones' (both texture readings); refit: the")
+    print("trial's focus-peak fit on noiseless G of those poses with the die at the taught x, y (z alone)")
+    print("and at its own (whole poses), the peak less the taught z in um (medians over the trials)\n")
     print(
         "| disturbances | texture | converged | median abs z | p90 | signed median z | median per die "
-        "| lateral G std, linear / spline | abs(upper - lower), linear / spline |"
+        "| lateral G std, linear / spline | abs(upper - lower), linear / spline "
+        "| refit, z alone, linear / spline | refit, whole poses, linear / spline |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for variant, interpolation in variants:
         rows = [(die, trial(variant, interpolation, die, seed)) for die in dies for seed in seeds]
         z = np.array([r["z_um"] for _, r in rows])
@@ -257,11 +279,17 @@ def print_trials(variants: list[tuple[str, str]], dies: list[int], seeds: list[i
         if "lateral_std_linear" in rows[0][1]:
             std = [np.median([r[f"lateral_std_{k}"] for _, r in rows]) for k in ("linear", "spline")]
             step = [np.median([abs(r[f"lateral_step_{k}"]) for _, r in rows]) for k in ("linear", "spline")]
-            lateral = f"{std[0]:.1e} / {std[1]:.1e} | {step[0]:.1e} / {step[1]:.1e}"
+            refits = [
+                np.nanmedian([r[f"{key}_{k}"] for _, r in rows]) for key in ("refit_z", "refit") for k in READINGS
+            ]
+            lateral = (
+                f"{std[0]:.1e} / {std[1]:.1e} | {step[0]:.1e} / {step[1]:.1e} "
+                f"| {refits[0]:+.2f} / {refits[1]:+.2f} | {refits[2]:+.2f} / {refits[3]:+.2f}"
+            )
         print(
             f"| {variant} | {interpolation} | {sum(r['converged'] for _, r in rows)} of {len(rows)} "
             f"| {np.median(np.abs(z)):.2f} | {np.percentile(np.abs(z), 90):.2f} | {np.median(z):+.2f} "
-            f"| {per_die} | {lateral or '-- | --'} |"
+            f"| {per_die} | {lateral or '-- | -- | -- | --'} |"
         )
 
 
