@@ -1,7 +1,7 @@
 """How much G depends on the die's sub-pixel position, and what that does to the focus-peak fit.
 
     python benchmarks/subpixel_focus.py [--dies 0,1,2] [--seeds 2] [--variants vibration|all]
-                                        [--no-trials] [--plot FILE]
+                                        [--no-trials] [--synthetic] [--plot FILE]
 
 Part 1, the renderer alone (noiseless, no disturbance, the die at its taught pose, the
 microscope focused there): G (eqs. 16-17, float frames in grey levels, before the 8-bit
@@ -293,12 +293,70 @@ def print_trials(variants: list[tuple[str, str]], dies: list[int], seeds: list[i
         )
 
 
+SYNTHETIC_NOISE = (0.0, 1.3e-4, 4e-4, 6e-4)
+"""Relative G scatter added in quadrature to the sensor's in part 3: none, the spline's and the
+bilinear reading's lateral scatter with vibration, and the bilinear one's on the whole bench."""
+
+
+def synthetic_loop(dies: list[int], runs: int = 40, ticks: int = 120) -> None:
+    """Part 3: the focus-peak fit alone with white G noise. The noiseless G(z) of the bench lens
+    at the taught pose (0.25 um steps) with white relative noise (the sensor's, from the
+    feature's own model, and SYNTHETIC_NOISE more); the dither's centre follows the fit each
+    tick, as the loop's z does; no stop rule. Seeded (numpy default_rng(0))."""
+    print("\n## 3. The fit alone: white G noise, the dither following the fit (bench lens, no stop rule)\n")
+    print("| die | noiseless fit's peak, window centred -3, -1.5, 0, 1.5, 3 um off | G noise | final: median, abs |")
+    print("|---|---|---|---|")
+    rng = np.random.default_rng(0)
+    for die in dies:
+        config = TrialConfig.build(seed=1000, bench=BENCH.only(), method="hybrid", **RIGS["bench"])
+        runner = ServoRunner(config, microscope=microscope("bench", die, "linear", noise=1.0), one_core=True)
+        ref, peak = runner.loop.reference, runner.loop.reference.peak
+        sensor = ref.gradient.noise(runner.loop.camera.grab()) / ref.gradient.G_desired
+        lens = microscope("bench", die, "linear")
+        lens.focus_depth_m = runner.microscope.focus_depth_m
+        runner.close()
+        zs = np.arange(-12.0, 12.0 + 1e-9, 0.25) * UM
+        q = np.array(ref.pose, float)
+        G = []
+        for z in zs:
+            q[2] = ref.pose[2] + z
+            G.append(gradient_energy(lens.defocused_albedo(lens.die_in_camera(q))))
+        curve = np.array(G) / max(G)
+
+        def fitted(samples: list[tuple[float, float]], peak: FocusPeak = peak) -> float | None:
+            peak.clear()
+            for z, g in samples:
+                peak.add(z, g, 0.0)
+            fit = peak.fit()
+            return None if fit is None else fit[0]
+
+        dither = [peak.dither_m * (1 if k % 2 else -1) for k in range(WINDOW_SAMPLES)]
+        centres = np.array([-3.0, -1.5, 0.0, 1.5, 3.0]) * UM
+        offsets = [fitted([(c + d, float(np.interp(c + d, zs, curve))) for d in dither]) for c in centres]
+        first = " ".join("--" if z is None else f"{z / UM:+.2f}" for z in offsets)
+        for extra in SYNTHETIC_NOISE:
+            sd = math.hypot(sensor, extra)
+            finals = []
+            for _ in range(runs):
+                centre, samples = 0.0, []
+                for k in range(ticks):
+                    z = centre + peak.dither_m * (1 if k % 2 else -1)
+                    samples.append((z, float(np.interp(z, zs, curve)) * (1.0 + sd * rng.standard_normal())))
+                    if len(samples) >= WINDOW_SAMPLES:
+                        z0 = fitted(samples[-WINDOW_SAMPLES:])
+                        centre = centre if z0 is None else z0
+                finals.append(centre / UM)
+            print(f"| {die} | {first} | {sd:.1e} | {np.median(finals):+.2f}, {np.median(np.abs(finals)):.2f} |")
+            first = ""
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dies", default="0,1,2")
     p.add_argument("--seeds", type=int, default=2, help="part 2's development seeds, 1000 .. 1000 + N - 1")
     p.add_argument("--variants", default="vibration", help=f"comma-separated, or all: {', '.join(TRIAL_VARIANTS)}")
-    p.add_argument("--no-trials", action="store_true", help="part 1 only")
+    p.add_argument("--no-trials", action="store_true", help="no part 2")
+    p.add_argument("--synthetic", action="store_true", help="part 3: the fit alone with white G noise")
     p.add_argument("--plot", type=Path, help="a figure of G against x for die 0")
     args = p.parse_args()
     dies = [int(d) for d in args.dies.split(",")]
@@ -313,6 +371,8 @@ def main() -> int:
                 p.error(f"unknown variant {unknown[0]!r}")
             variants = [(n, t) for n in names for t in TRIAL_VARIANTS[n][3]]
             print_trials(variants, dies, [1000 + k for k in range(args.seeds)])
+        if args.synthetic:
+            synthetic_loop(dies)
     print(
         f"\n{time.time() - start:.0f} s wall, {time.process_time() - cpu:.0f} s CPU, "
         f"load average at the end: {os.getloadavg()[0]:.2f}"
