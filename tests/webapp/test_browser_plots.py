@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from tests.webapp.conftest import start_app
 from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playwright)
     Page,
     browser,
@@ -23,6 +22,7 @@ from tests.webapp.test_browser import (  # noqa: F401  (fixtures: browser, playw
     pytestmark,  # skipped, each test reported, without chromium or Playwright
     wait_shown_iteration,
 )
+from tests.webapp.test_browser_controls import lab_app  # noqa: F401  (a paper-6dof lab of this module's own)
 
 SHOTS = Path("/tmp/hvslab-browser-plots")
 
@@ -48,14 +48,6 @@ GEOMETRY = """() => Object.values(window.__viserTestpoints.uplots).map(({chart})
 POWER_OF_TEN = re.compile(r"^(1e-?\d+|0\.0*1|10*)$")
 LABEL_HALF_PX = 6.0
 """Half the height of a 12 px tick label: a label centred nearer the canvas' edge is cut off."""
-
-
-@pytest.fixture(scope="module")
-def lab_app():
-    server, app = start_app(scenario="paper-6dof", compute_z_sweep=True)
-    yield server, app
-    app.close()
-    server.stop()
 
 
 @pytest.fixture(scope="module")
