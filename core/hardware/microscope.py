@@ -28,6 +28,10 @@ from core.geometry import homogeneous, invert, platform_transform
 from core.hardware.psf import DiskRenderer
 from core.hardware.sample import Die
 
+WARP_FLAGS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos4": cv2.INTER_LANCZOS4}
+"""The OpenCV warp of each :attr:`Optics.texture_interpolation` but the spline."""
+TEXTURE_READINGS = (*WARP_FLAGS, "spline")
+
 
 @dataclass(frozen=True)
 class Optics:
@@ -63,16 +67,20 @@ class Optics:
     texture_interpolation: str = "linear"
     """How :meth:`SimulatedMicroscope.sharp_albedo` reads the prefiltered texture at each pixel's
     die point: "linear", OpenCV's bilinear warp, whose low-pass depends on the sub-pixel phase
-    (variance t (1 - t) texel^2 at fraction t), or "spline", a cubic B-spline through the texels
-    (:func:`scipy.ndimage.map_coordinates`), a continuous image that does not (exploratory,
-    benchmarks/subpixel_focus.py; a frame in focus some 30 times slower). The mip path of large
-    blurs stays linear."""
+    (variance t (1 - t) texel^2 at fraction t); "cubic" or "lanczos4", OpenCV's bicubic (4 x 4
+    texels) or Lanczos (8 x 8) warp, which depend on it less; or "spline", a cubic B-spline
+    through the texels (:func:`scipy.ndimage.map_coordinates`), a continuous image that barely
+    does (exploratory, benchmarks/subpixel_focus.py; a frame in focus some 30 times slower). All
+    pass through the texels. The mip path of large blurs stays linear."""
 
     def __post_init__(self) -> None:
         if self.psf not in ("gaussian", "disk"):
             raise ValueError(f"psf must be 'gaussian' or 'disk', not {self.psf!r}")
-        if self.texture_interpolation not in ("linear", "spline"):
-            raise ValueError(f"texture_interpolation must be 'linear' or 'spline', not {self.texture_interpolation!r}")
+        if self.texture_interpolation not in TEXTURE_READINGS:
+            raise ValueError(
+                f"texture_interpolation must be one of {', '.join(map(repr, TEXTURE_READINGS))}, "
+                f"not {self.texture_interpolation!r}"
+            )
 
     @property
     def px(self) -> float:
@@ -298,7 +306,7 @@ class SimulatedMicroscope:
             self._texture,
             self._texture_from_view(T_cD) @ shift,
             size,
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            flags=WARP_FLAGS[o.texture_interpolation] | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=o.background_albedo,
         )

@@ -411,52 +411,71 @@ def test_stage_camera_follows_the_stage_pose():
 
 
 # ----------------------------------------------------------------------------------------
-# the texture's reading: bilinear or a cubic B-spline (Optics.texture_interpolation)
+# the texture's reading: OpenCV's warps or a cubic B-spline (Optics.texture_interpolation)
 # ----------------------------------------------------------------------------------------
+
+OTHER_READINGS = ("cubic", "lanczos4", "spline")
 
 
 @pytest.fixture(scope="module")
-def spline_textured(textured):
-    """``textured`` with the texture read by its cubic B-spline."""
+def read_by(textured):
+    """``textured`` with the texture read by each of :data:`OTHER_READINGS` (name -> microscope)."""
     from dataclasses import replace
 
     from core.hardware.microscope import SimulatedMicroscope
 
-    optics = replace(textured.config.optics, texture_interpolation="spline")
-    return SimulatedMicroscope(textured.die, replace(textured.config, optics=optics), pivot_m=textured.pivot_m)
+    def microscope(reading):
+        optics = replace(textured.config.optics, texture_interpolation=reading)
+        return SimulatedMicroscope(textured.die, replace(textured.config, optics=optics), pivot_m=textured.pivot_m)
+
+    return {reading: microscope(reading) for reading in OTHER_READINGS}
 
 
-def test_texture_interpolation_is_linear_or_spline():
+def G_swing(m):
+    """Peak to peak of G over its mean, a frame in focus over half a pixel of stage x (one texel)."""
+    from core.servo.features import gradient_energy
+
+    shifts = np.arange(0.0, 0.5 + 1e-9, 0.05) * m.config.optics.pixel_m
+    G = [gradient_energy(m.defocused_albedo(m.die_in_camera(_pose(x=x)))) for x in shifts]
+    return np.ptp(G) / np.mean(G)
+
+
+def test_texture_interpolation_is_one_of_the_readings():
     from core.hardware.microscope import Optics
 
     assert Optics().texture_interpolation == "linear"
-    with pytest.raises(ValueError, match="texture_interpolation"):
-        Optics(texture_interpolation="cubic")
+    for reading in OTHER_READINGS:
+        assert Optics(texture_interpolation=reading).texture_interpolation == reading
+    with pytest.raises(ValueError, match="texture_interpolation must be one of 'linear', 'cubic'"):
+        Optics(texture_interpolation="nearest")
 
 
-def test_the_spline_meets_the_linear_warp_on_the_texels(textured, spline_textured):
+@pytest.mark.parametrize("reading", OTHER_READINGS)
+def test_every_reading_meets_the_linear_warp_on_the_texels(textured, read_by, reading):
     """A quarter pixel off the home pose in x and y every pixel centre falls on a texel centre
-    (2 texels a pixel), where both readings give the texel itself, margin included; half a
-    texel from them (at home) the bilinear warp averages two texels and the spline does not."""
+    (2 texels a pixel), where every reading gives the texel itself, margin included; half a
+    texel from them (at home) the bilinear warp averages two texels and the others do not."""
+    m = read_by[reading]
     quarter = 0.25 * textured.config.optics.pixel_m
     on_texels = textured.die_in_camera(_pose(x=quarter, y=quarter))
-    linear, spline = textured.sharp_albedo(on_texels, 3), spline_textured.sharp_albedo(on_texels, 3)
-    assert spline.shape == linear.shape == (SMALL_H + 6, SMALL_W + 6)
-    assert np.abs(spline - linear).max() < 1e-4
+    linear, other = textured.sharp_albedo(on_texels, 3), m.sharp_albedo(on_texels, 3)
+    assert other.shape == linear.shape == (SMALL_H + 6, SMALL_W + 6)
+    assert np.abs(other - linear).max() < 1e-4
     between = textured.die_in_camera(_pose())
-    assert np.abs(spline_textured.sharp_albedo(between) - textured.sharp_albedo(between)).max() > 0.01
+    assert np.abs(m.sharp_albedo(between) - textured.sharp_albedo(between)).max() > 0.01
 
 
-def test_the_spline_takes_the_sub_pixel_phase_out_of_G(textured, spline_textured):
-    """G of a frame in focus over half a pixel of stage x (one texel): the bilinear warp's
-    low-pass follows the phase, the spline's continuous image barely does."""
-    from core.servo.features import gradient_energy
-
-    def G_range(m):
-        shifts = np.arange(0.0, 0.5 + 1e-9, 0.05) * m.config.optics.pixel_m
-        G = [gradient_energy(m.defocused_albedo(m.die_in_camera(_pose(x=x)))) for x in shifts]
-        return np.ptp(G) / np.mean(G)
-
-    linear, spline = G_range(textured), G_range(spline_textured)
+def test_the_spline_takes_the_sub_pixel_phase_out_of_G(textured, read_by):
+    """G's swing over one texel: the bilinear warp's low-pass follows the phase, the spline's
+    continuous image barely does."""
+    linear = G_swing(textured)
     assert linear > 0.01
-    assert spline < 0.1 * linear
+    assert G_swing(read_by["spline"]) < 0.1 * linear
+
+
+def test_the_wider_warps_swing_less_than_the_bilinear(textured, read_by):
+    """OpenCV's bicubic and Lanczos-4 warps leave less of the phase in G than its bilinear
+    one, the 8 x 8 Lanczos kernel less than the 4 x 4 cubic."""
+    linear, cubic, lanczos = G_swing(textured), G_swing(read_by["cubic"]), G_swing(read_by["lanczos4"])
+    assert cubic < 0.5 * linear
+    assert lanczos < 0.5 * cubic
