@@ -1,6 +1,7 @@
 """How much G depends on the die's sub-pixel position, and what that does to the focus-peak fit.
 
     python benchmarks/subpixel_focus.py [--dies 0,1,2] [--seeds 2] [--variants vibration|all]
+                                        [--readings linear,spline,cubic,lanczos4]
                                         [--no-trials] [--synthetic] [--plot FILE]
 
 Part 1, the renderer alone (noiseless, no disturbance, the die at its taught pose, the
@@ -9,17 +10,21 @@ rounding) against a lateral stage shift of 0 .. 1 object pixel in x and in y (0.
 around the taught pose within +-0.02 px (the floor vibration's 0.1 um rms on 5 um pixels),
 and against z (+-5 um, 1 um steps), on the claims' bench lens (paper-zoom, disk PSF) and on
 the ideal rig's (ideal-gaussian), each with the texture read bilinearly (the default) and by
-a cubic B-spline (``Optics.texture_interpolation = "spline"``).
+a cubic B-spline (``Optics.texture_interpolation = "spline"``), or by the readings given
+(``--readings``: also OpenCV's bicubic and Lanczos-4 warps, "cubic" and "lanczos4").
 
 Part 2, closed-loop trials: the exploratory stop rule's condition (claims' bench rig,
 ``StopRule.measured_noise``, the IV-B start) on development seeds 1000.. x the dies, with the
-default texture reading and with the spline, under floor vibration alone (``--variants all``:
-also no disturbance, vibration on z only, on x, y only, without its 12.5 Hz band, which the
-25 Hz loop samples at its Nyquist rate, and every disturbance). For each trial with vibration
-the die's exposure poses behind its last 20 focus-peak samples are rendered again, noiseless,
-with z held at the taught focus: what the die's lateral motion alone does to G; and the
-trial's own focus-peak fit is run again on noiseless G of those poses, with the die at the
-taught x, y (z alone) and at its own: the fit's error without sensor noise.
+default texture reading and with the spline (each variant's own list; ``--readings``: those on
+every variant), under floor vibration alone (``--variants all``: also no disturbance,
+vibration on z only, on x, y only, without its 12.5 Hz band, which the 25 Hz loop samples at
+its Nyquist rate, and every disturbance). For each trial with vibration the die's exposure
+poses behind its last 20 focus-peak samples are rendered again, noiseless, with z held at the
+taught focus, under each compared reading: what the die's lateral motion alone does to G; and
+the trial's own focus-peak fit is run again on noiseless G of those poses, with the die at the
+taught x, y (z alone) and at its own: the fit's error without sensor noise. The trial's frames'
+render time (the scene, :meth:`SimulatedMicroscope.defocused_albedo`, one a frame; median over
+the trial's frames, then over the trials) is printed beside them.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ sys.path.insert(0, str(HERE))
 import core.hardware.disturbances.stage as stage_module  # noqa: E402
 from core.hardware.disturbances import BENCH, FloorVibration  # noqa: E402
 from core.hardware.disturbances.stage import VC_BANDS_HZ, BenchStage  # noqa: E402
-from core.hardware.microscope import SimulatedMicroscope  # noqa: E402
+from core.hardware.microscope import TEXTURE_READINGS, SimulatedMicroscope  # noqa: E402
 from core.hardware.sample import DieSpec, procedural_die  # noqa: E402
 from core.servo.config import TrialConfig  # noqa: E402
 from core.servo.features import gradient_energy  # noqa: E402
@@ -54,6 +59,7 @@ from core.units import UM  # noqa: E402
 RIGS = {"bench": {"preset": "paper-zoom", "psf": ""}, "ideal": {"preset": "ideal-gaussian", "psf": "gaussian"}}
 """The claims' lens (its own disk PSF) and the ideal rig's, as TrialConfig fields."""
 READINGS = ("linear", "spline")
+"""The readings compared unless ``--readings`` says otherwise."""
 VIBRATION_PX = 0.02
 """The floor vibration's rms per axis (0.10 um, docs/simulator.md) on 5 um object pixels."""
 WINDOW_SAMPLES = 20
@@ -124,7 +130,7 @@ def print_renderer(dies: list[int], interpolations: tuple[str, ...]) -> dict:
     for rig in RIGS:
         for interpolation in interpolations:
             curve = results[rig, interpolation, dies[0]]["curve_x"]
-            print(f"  {rig:5s} {interpolation:6s} " + " ".join(f"{1e4 * (g - 1):+.1f}" for g in curve))
+            print(f"  {rig:5s} {interpolation:8s} " + " ".join(f"{1e4 * (g - 1):+.1f}" for g in curve))
     return results
 
 
@@ -166,6 +172,26 @@ TRIAL_VARIANTS = {
 bands switched off (Hz); the texture readings run)."""
 
 
+@contextmanager
+def render_clock():
+    """The wall time (ms) of every :meth:`SimulatedMicroscope.defocused_albedo` call meanwhile,
+    one a frame on the bench rig (:class:`core.hardware.disturbances.camera.BenchCamera`)."""
+    scene = SimulatedMicroscope.defocused_albedo
+    times_ms: list[float] = []
+
+    def timed(m, T_cD):
+        start = time.perf_counter()
+        out = scene(m, T_cD)
+        times_ms.append(1e3 * (time.perf_counter() - start))
+        return out
+
+    SimulatedMicroscope.defocused_albedo = timed  # type: ignore[method-assign]
+    try:
+        yield times_ms
+    finally:
+        SimulatedMicroscope.defocused_albedo = scene  # type: ignore[method-assign]
+
+
 class SampleLog:
     """The exposure pose behind each focus-peak sample of one trial (patched into the rig)."""
 
@@ -205,10 +231,10 @@ def lateral_G(m: SimulatedMicroscope, poses: np.ndarray, z_m: float) -> np.ndarr
     return np.array(values) / np.mean(values)
 
 
-def trial(variant: str, interpolation: str, die: int, seed: int) -> dict:
+def trial(variant: str, interpolation: str, die: int, seed: int, readings: tuple[str, ...] = READINGS) -> dict:
     """One trial of the exploratory stop rule's condition on the bench rig with ``variant``'s
     disturbances; and, over its last window of focus-peak samples, G of the die's lateral
-    exposure poses alone (z held at the taught focus), under both texture readings."""
+    exposure poses alone (z held at the taught focus), under each of ``readings``."""
     names, axes, bands_off, _ = TRIAL_VARIANTS[variant]
     bench = BENCH if names is None else BENCH.only(*((names,) if isinstance(names, str) else names))
     config = TrialConfig.build(
@@ -221,14 +247,19 @@ def trial(variant: str, interpolation: str, die: int, seed: int) -> dict:
         **RIGS["bench"],
     )
     bands = [0.0 if f in bands_off else 1.0 for f in VC_BANDS_HZ]
-    with vibration_shape(axes, bands), SampleLog().recording() as log:
-        m = microscope("bench", die, interpolation, seed=seed, noise=config.noise)
+    m = microscope("bench", die, interpolation, seed=seed, noise=config.noise)
+    with vibration_shape(axes, bands), SampleLog().recording() as log, render_clock() as frames_ms:
         runner = ServoRunner(config, microscope=m, one_core=True)
         taught_z = float(runner.observer.physical(runner.desired_pose)[2])
         for _ in runner.run():
             pass
     runner.close()
-    out = {"converged": runner.converged, "iterations": runner.iteration, "z_um": float(runner.stage_error()[2])}
+    out = {
+        "converged": runner.converged,
+        "iterations": runner.iteration,
+        "z_um": float(runner.stage_error()[2]),
+        "render_ms": float(np.median(frames_ms)),
+    }
     window = log.samples[-WINDOW_SAMPLES:]
     if "vibration" in bench.enabled and window:
         poses = np.array([p for p, _ in window])
@@ -236,7 +267,7 @@ def trial(variant: str, interpolation: str, die: int, seed: int) -> dict:
         upper = z > np.median(z)  # the dither's upper samples
         taught = np.array(runner.observer.physical(runner.desired_pose), float)
         z_alone = np.where(np.arange(6) == 2, poses, taught)  # the die at the taught x, y and angles
-        for reading in READINGS:
+        for reading in readings:
             lens = microscope("bench", die, reading, seed=seed)
             lens.focus_depth_m = runner.microscope.focus_depth_m
             g = lateral_G(lens, poses, taught_z)
@@ -258,38 +289,47 @@ def refit(peak: FocusPeak, m: SimulatedMicroscope, poses: np.ndarray, taught_z: 
     return math.nan if fit is None else (fit[0] - taught_z) / UM
 
 
-def print_trials(variants: list[tuple[str, str]], dies: list[int], seeds: list[int]) -> None:
+def per_reading(rows: list[tuple[int, dict]], readings: tuple[str, ...], key: str, form: str, signed=False) -> str:
+    """The trials' median of ``key`` (of its magnitude unless ``signed``) per reading, " / "-joined."""
+    values = [[r[f"{key}_{k}"] for _, r in rows] for k in readings]
+    return " / ".join(format(np.nanmedian(v if signed else np.abs(v)), form) for v in values)
+
+
+def print_trials(
+    variants: list[tuple[str, str]], dies: list[int], seeds: list[int], readings: tuple[str, ...] = READINGS
+) -> None:
     print("\n## 2. Trials: the exploratory stop rule's IV-B condition on the bench rig, noise on\n")
     print("stage z error at the stop (um); lateral G: over the last 20 focus-peak samples, G of the die's")
     print("x, y (and rotations) at each exposure with z held at the taught focus, noiseless, over their mean:")
-    print("its std, and upper-dither samples' mean less lower ones' (both texture readings); refit: the")
+    print("its std, and upper-dither samples' mean less lower ones' (each compared reading); refit: the")
     print("trial's focus-peak fit on noiseless G of those poses with the die at the taught x, y (z alone)")
-    print("and at its own (whole poses), the peak less the taught z in um (medians over the trials)\n")
+    print("and at its own (whole poses), the peak less the taught z in um (medians over the trials);")
+    print("render ms: the scene's time a frame (median over the trial's frames, then over the trials)\n")
+    names = " / ".join(readings)
     print(
         "| disturbances | texture | converged | median abs z | p90 | signed median z | median per die "
-        "| lateral G std, linear / spline | abs(upper - lower), linear / spline "
-        "| refit, z alone, linear / spline | refit, whole poses, linear / spline |"
+        f"| render ms | lateral G std, {names} | abs(upper - lower), {names} "
+        f"| refit, z alone, {names} | refit, whole poses, {names} |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for variant, interpolation in variants:
-        rows = [(die, trial(variant, interpolation, die, seed)) for die in dies for seed in seeds]
+        rows = [(die, trial(variant, interpolation, die, seed, readings)) for die in dies for seed in seeds]
         z = np.array([r["z_um"] for _, r in rows])
         per_die = ", ".join(f"{np.median([r['z_um'] for d, r in rows if d == die]):+.2f}" for die in dies)
-        lateral = ""
-        if "lateral_std_linear" in rows[0][1]:
-            std = [np.median([r[f"lateral_std_{k}"] for _, r in rows]) for k in ("linear", "spline")]
-            step = [np.median([abs(r[f"lateral_step_{k}"]) for _, r in rows]) for k in ("linear", "spline")]
-            refits = [
-                np.nanmedian([r[f"{key}_{k}"] for _, r in rows]) for key in ("refit_z", "refit") for k in READINGS
-            ]
-            lateral = (
-                f"{std[0]:.1e} / {std[1]:.1e} | {step[0]:.1e} / {step[1]:.1e} "
-                f"| {refits[0]:+.2f} / {refits[1]:+.2f} | {refits[2]:+.2f} / {refits[3]:+.2f}"
+        lateral = "-- | -- | -- | --"
+        if f"lateral_std_{readings[0]}" in rows[0][1]:
+            lateral = " | ".join(
+                (
+                    per_reading(rows, readings, "lateral_std", ".1e"),
+                    per_reading(rows, readings, "lateral_step", ".1e"),
+                    per_reading(rows, readings, "refit_z", "+.2f", signed=True),
+                    per_reading(rows, readings, "refit", "+.2f", signed=True),
+                )
             )
         print(
             f"| {variant} | {interpolation} | {sum(r['converged'] for _, r in rows)} of {len(rows)} "
             f"| {np.median(np.abs(z)):.2f} | {np.percentile(np.abs(z), 90):.2f} | {np.median(z):+.2f} "
-            f"| {per_die} | {lateral or '-- | -- | -- | --'} |"
+            f"| {per_die} | {np.median([r['render_ms'] for _, r in rows]):.1f} | {lateral} |"
         )
 
 
@@ -355,22 +395,31 @@ def main() -> int:
     p.add_argument("--dies", default="0,1,2")
     p.add_argument("--seeds", type=int, default=2, help="part 2's development seeds, 1000 .. 1000 + N - 1")
     p.add_argument("--variants", default="vibration", help=f"comma-separated, or all: {', '.join(TRIAL_VARIANTS)}")
+    p.add_argument(
+        "--readings",
+        help="comma-separated texture readings compared in parts 1 and 2 (default: linear,spline; part 2 each "
+        "variant's own), of " + ", ".join(TEXTURE_READINGS),
+    )
     p.add_argument("--no-trials", action="store_true", help="no part 2")
     p.add_argument("--synthetic", action="store_true", help="part 3: the fit alone with white G noise")
     p.add_argument("--plot", type=Path, help="a figure of G against x for die 0")
     args = p.parse_args()
     dies = [int(d) for d in args.dies.split(",")]
+    readings = READINGS if args.readings is None else tuple(args.readings.split(","))
+    unknown = [r for r in readings if r not in TEXTURE_READINGS]
+    if unknown:
+        p.error(f"unknown reading {unknown[0]!r}")
     start, cpu = time.time(), time.process_time()
     print(f"load average at start: {os.getloadavg()[0]:.2f}\n")
     with threadpool_limits(1):
-        results = print_renderer(dies, ("linear", "spline"))
+        results = print_renderer(dies, readings)
         if not args.no_trials:
             names = list(TRIAL_VARIANTS) if args.variants == "all" else args.variants.split(",")
             unknown = [n for n in names if n not in TRIAL_VARIANTS]
             if unknown:
                 p.error(f"unknown variant {unknown[0]!r}")
-            variants = [(n, t) for n in names for t in TRIAL_VARIANTS[n][3]]
-            print_trials(variants, dies, [1000 + k for k in range(args.seeds)])
+            variants = [(n, t) for n in names for t in (TRIAL_VARIANTS[n][3] if args.readings is None else readings)]
+            print_trials(variants, dies, [1000 + k for k in range(args.seeds)], readings)
         if args.synthetic:
             synthetic_loop(dies)
     print(
@@ -390,11 +439,12 @@ def plot(results: dict, die: int, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
     x = np.arange(0.0, 1.0 + 1e-9, 0.05)
+    styles = dict(zip(dict.fromkeys(k[1] for k in results), ("-", "--", "-.", ":")))
     for (rig, interpolation, d), r in results.items():
         if d == die:
-            style = "-" if interpolation == "linear" else "--"
+            style = styles[interpolation]
             ax.plot(x, 1e4 * (r["curve_x"] - 1), style, marker=".", label=f"{rig}, {interpolation}")
-    drop = results["bench", "linear", die]["drop_3um"]
+    drop = next(r["drop_3um"] for (rig, _, d), r in results.items() if rig == "bench" and d == die)
     ax.axhspan(-1e4 * drop, 0.0, color="0.85", label="3 um of defocus (bench lens)")
     ax.set_xlabel("stage x shift (object pixels)")
     ax.set_ylabel("G / G(0) - 1  (1e-4)")
