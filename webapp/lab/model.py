@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from core.hardware.sample import Die
 from core.servo.config import TrialConfig
+from core.servo.record import IterationRecord
 from core.studies.scenarios import SCENARIOS, scenario_config, z_sweep
 from core.trial import ServoRunner
 from webapp.lab.lighting import Lighting
@@ -67,8 +68,7 @@ class LabModel:
         self._trail = Trail()
         self.commands_applied = 0
         """How many posted commands the servo thread has applied (:meth:`LabState.post`'s tickets)."""
-        self._final_error: tuple[float, ...] | None = None
-        self._final_stage_error: tuple[float, ...] | None = None
+        self._final: IterationRecord | None = None
         self._start_frame: NDArray[np.uint8] | None = None
         self._shown_error: tuple[NDArray, NDArray, NDArray[np.float32] | None] | None = None
         self.on_desired_image: Callable[[NDArray[np.float32]], None] = lambda image: None
@@ -92,7 +92,7 @@ class LabModel:
         self.recorder.close("re-armed before it ended", r.summary if before is None else lambda: before)
         if before is not None:
             self.past_trials.keep(*old, before)
-        self._final_error = self._final_stage_error = None
+        self._final = None
         self.show_start_frame()
         self.config = config
         self.running = False
@@ -139,12 +139,11 @@ class LabModel:
         if r.done:
             self.running = False
             summary = r.summary()
-            self._final_error = tuple(float(v) for v in summary["final_error"].values())
-            self._final_stage_error = tuple(float(v) for v in summary["stage_error"].values())
-            saved = r.saved_records()  # the iterations, then the pose after the last move
-            self.recorder.append(saved[-1], self.config, self.trial_id, self.lighting.schedule, final=True)
+            self._final = r.final_record()  # the pose after the last move
+            if self._final is not None:
+                self.recorder.append(self._final, self.config, self.trial_id, self.lighting.schedule, final=True)
             self.recorder.close("converged" if r.converged else "stopped", lambda: summary)
-            self.past_trials.keep(self.trial_id, self.config, saved, summary)
+            self.past_trials.keep(self.trial_id, self.config, r.saved_records(), summary)
             self.notices.post(
                 "Trial converged" if r.converged else "Trial stopped",
                 f"iteration {r.iteration}: {r.stop_reason}",
@@ -216,7 +215,6 @@ class LabModel:
             desired_origin=self.desired_origin,
             light_version=self.lighting.version,
             records=tuple(r.records),
-            saved_records=tuple(r.saved_records()) if r.done else (),
             record_times=tuple(self._record_times),
             live_image=live,
             desired_image=r.desired_image,
@@ -230,8 +228,7 @@ class LabModel:
             z_source=r.z_source,
             xy_source=r.xy_source,
             residual_ratio=r.residual_ratio,
-            final_error=self._final_error,
-            final_stage_error=self._final_stage_error,
+            final_record=self._final,
             past_trials=self.past_trials.all(),
             commands_applied=self.commands_applied,
             die_version=self.die_version,

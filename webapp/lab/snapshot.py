@@ -81,9 +81,6 @@ class LabSnapshot:
     records: tuple[IterationRecord, ...]
     record_times: tuple[float, ...]
     """time.monotonic() when each record was made (same length as ``records``)."""
-    saved_records: tuple[IterationRecord, ...]
-    """Once the trial has stopped, what its CSV holds: ``records``, then the pose after the last
-    move (:meth:`core.trial.ServoRunner.saved_records`); empty while it runs."""
     live_image: NDArray[np.uint8] | None
     desired_image: NDArray[np.float32]
     error_image: NDArray[np.float32] | None
@@ -103,16 +100,30 @@ class LabSnapshot:
     """What drove x, y in the last iteration (:attr:`core.servo.ServoRunner.xy_source`)."""
     residual_ratio: float | None = None
     """The last e_I^2 over what the sensor noise explains (:attr:`core.servo.ServoRunner.residual_ratio`)."""
-    final_error: tuple[float, ...] | None = None
-    """Once the trial stopped: the true pose error after its last move (x, y, z µm, rx, ry, rz °),
-    as :meth:`core.trial.ServoRunner.summary` and ``hvslab trial --json`` give it. The last record
-    holds the error where that iteration grabbed its image, one move earlier."""
-    final_stage_error: tuple[float, ...] | None = None
-    """The same moment as the stage's own sensors measure it against the taught pose (stage
-    axes, µm and °): what the paper could report."""
+    final_record: IterationRecord | None = None
+    """Once the trial stopped: the pose after its last move
+    (:meth:`core.trial.ServoRunner.final_record`), as ``hvslab trial --json`` reports it. The
+    last record holds the error where that iteration grabbed its image, one move earlier."""
     past_trials: tuple[PastTrial, ...] = ()
     """The last trials that ran, newest first, for download."""
     commands_applied: int = 0
     """How many posted commands were applied when this snapshot was made (:meth:`LabState.post`)."""
     die_version: int = 0
     """Bumped when the user's sample replaced the die (:attr:`LabState.statics` then holds the new one)."""
+
+    @property
+    def final_error(self) -> tuple[float, ...] | None:
+        """The true pose error after the last move (x, y, z µm, rx, ry, rz °), once stopped."""
+        return None if self.final_record is None else self.final_record.error_um_deg
+
+    @property
+    def final_stage_error(self) -> tuple[float, ...] | None:
+        """The same moment as the stage's own sensors measure it against the taught pose (stage
+        axes, µm and °): what the paper could report."""
+        return None if self.final_record is None else self.final_record.stage_error_um_deg
+
+    @property
+    def saved_records(self) -> tuple[IterationRecord, ...]:
+        """Once stopped, what the trial's CSV holds: ``records``, then :attr:`final_record`
+        (:meth:`core.trial.ServoRunner.saved_records`); empty while it runs."""
+        return () if self.final_record is None else (*self.records, self.final_record)
