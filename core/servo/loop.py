@@ -132,10 +132,10 @@ class ServoLoop:
         self.iteration, self.epoch, self.xy_coarse, self.converged = 0, 0, False, False
         self.stop_reason: str | None = None
         self.held_axes: tuple[int, ...] = ()
+        """Axes the image could not resolve when the trial settled (held by the law, not converged)."""
         self._judged_eI: float | None = None
         """With :attr:`StopRule.measured_noise`, the last iteration's e_I^2 per pixel as the
         residual test judges it (what no pose change explains), for :attr:`residual_ratio`."""
-        """Axes the image could not resolve when the trial settled (held by the law, not converged)."""
         self.last_image: NDArray[np.uint8] | None = None
         self.smoothing = CoarseToFine(0.0, calibration)
         self._started = False
