@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(HERE))  # this checkout's core (for the final row's definition)
 TRIALS = {
     "paper-6dof": ["--scenario", "paper-6dof"],
     "compare-hybrid": ["--scenario", "paper-compare"],
@@ -76,8 +77,10 @@ def run(checkout: Path, name: str, out: Path) -> dict:
 def iteration_rows(path: Path) -> list[dict]:
     """A records CSV's iteration rows: without the final row (the pose after the last move, no
     image measured) that ``hvslab trial --out`` ends with since 2026-12-24."""
+    from core.servo.record import IterationRecord  # this checkout's: what makes a row the final one
+
     rows = list(csv.DictReader(path.open()))
-    return rows[:-1] if rows and rows[-1]["eI_per_pixel"] == "nan" else rows
+    return rows[:-1] if rows and IterationRecord.from_row(list(rows[-1].values())).is_final else rows
 
 
 def differences(a: Path, b: Path) -> str:
