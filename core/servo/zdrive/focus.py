@@ -81,13 +81,15 @@ class FocusDrive:
         self, fit, meas: GradientEnergyMeasurement, noise_G: float, focus_h: float, iteration: int, gains: Gains
     ) -> ZCommand:
         """z's target from ``meas`` (eqs. 18-21) or the focus-peak ``fit`` (:meth:`FocusPeak.fit`)."""
-        peak, sensor = FocusPeak.with_std(fit, noise_G), FocusPeak.with_std(fit, noise_G, measured=False)
+        peak = FocusPeak.with_std(fit, noise_G)
         m, step = self.gradient.m, gains.lam_z * gains.dt_s
         self.z_peak = None
         dither = self.peak.dither_m * (1 if iteration % 2 else -1)
         if peak is not None and peak[1] * m < self.rule.peak_std_px:
             self.z_peak, self.z_std = peak[0], peak[1]
-            self.z_std_sensor = sensor[1] if sensor is not None else peak[1]
+            sensor = FocusPeak.with_std(fit, noise_G, measured=False)
+            assert sensor is not None  # the same fit as peak's
+            self.z_std_sensor = sensor[1]
             offset = focus_h - peak[0] - dither
             return ZCommand(offset, step * max(abs(offset), meas.distance_m), focus_h - peak[0], std_m=self.z_std)
         offset = meas.e_G / meas.L_G if meas.L_G != 0 else 0.0
